@@ -1,0 +1,1 @@
+"""agents parts of taskforge (registered on import of their modules)."""

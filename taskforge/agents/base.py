@@ -1,0 +1,65 @@
+"""The agent interface: learners and scripted controllers alike.
+
+An agent is built from its validated params and an :class:`AgentSpec` that describes the task it
+acts in (spaces, the named observation layout, the action map), and is driven by the run loop:
+``reset`` at each episode start, ``act`` each step, ``observe`` after each step.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+
+from taskforge.errors import ConfigError, UnknownNameError
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """What an agent knows about its task."""
+
+    task: str
+    observation_space: gym.spaces.Box
+    action_space: gym.spaces.Box
+    #: observation slice label -> (start, stop)
+    layout: dict[str, tuple[int, int]]
+    #: action dimension name -> (low, high) in device units
+    action_ranges: dict[str, tuple[float, float]]
+    action_cycle: float
+    episode_steps: int
+
+    def slice(self, label: str, path: str) -> slice:
+        if label not in self.layout:
+            raise UnknownNameError(path, "observation of this task", label, self.layout)
+        start, stop = self.layout[label]
+        return slice(start, stop)
+
+    def index(self, label: str, path: str) -> int:
+        s = self.slice(label, path)
+        if s.stop - s.start != 1:
+            raise ConfigError(path, "an observation of one element", label)
+        return s.start
+
+
+class Agent(abc.ABC):
+    """Base class of registered agents."""
+
+    Params: ClassVar[type]
+
+    def __init__(self, params: Any, spec: AgentSpec, *, seed: int, path: str = "agent"):
+        self.params = params
+        self.spec = spec
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, obs: np.ndarray, info: dict) -> None:  # noqa: B027 - optional hook
+        """Called with the first observation of each episode."""
+
+    @abc.abstractmethod
+    def act(self, obs: np.ndarray, info: dict) -> np.ndarray:
+        """The normalized action for ``obs``."""
+
+    def observe(self, obs, action, reward, terminated, truncated, info) -> None:  # noqa: B027
+        """Called after each step (learners store the transition)."""

@@ -1,0 +1,137 @@
+"""The ``taskforge`` command.
+
+::
+
+    taskforge run [hydra overrides...]     run an agent on a task (a Hydra app; -m for sweeps)
+    taskforge check [overrides...]         print the resolved task without opening a device
+    taskforge plugins                      list every registered part and where it comes from
+    taskforge sim <robot> [options...]     run a robot's protocol-speaking simulator
+
+Invalid configuration exits with status 2 and one line naming the key path; a device failure
+exits with status 1 and one line naming the port.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+
+from taskforge.errors import ConfigError, TaskforgeError
+
+USAGE = __doc__.split("::", 1)[1].split("Invalid", 1)[0].strip("\n")
+SIMULATORS = {"dxl": "taskforge.devices.dxl.server"}
+SIM_ENTRY_POINTS = "taskforge.simulators"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help", "help"):
+        print("usage:\n" + USAGE)
+        return 0 if args else 2
+    command, rest = args[0], args[1:]
+    handlers = {"run": cmd_run, "check": cmd_check, "plugins": cmd_plugins, "sim": cmd_sim}
+    if command not in handlers:
+        return _fail(ConfigError("command", "one of " + ", ".join(handlers), command), 2)
+    try:
+        return handlers[command](rest)
+    except ConfigError as exc:
+        return _fail(exc, 2)
+    except TaskforgeError as exc:
+        return _fail(exc, 1)
+    except KeyboardInterrupt:
+        print("taskforge: interrupted", file=sys.stderr)
+        return 130
+
+
+def _fail(exc: Exception, code: int) -> int:
+    print(f"taskforge: error: {exc}", file=sys.stderr)
+    return code
+
+
+# -- check ----------------------------------------------------------------------------------
+def cmd_check(args: list[str]) -> int:
+    from taskforge.config import load_config
+    from taskforge.describe import describe_task
+    from taskforge.run import prepare
+
+    prep = prepare(load_config(_overrides(args)))
+    print(describe_task(prep.task))
+    return 0
+
+
+# -- run ------------------------------------------------------------------------------------
+def cmd_run(args: list[str]) -> int:
+    from taskforge.config import load_config
+    from taskforge.run import prepare
+
+    multirun = any(a in ("-m", "--multirun") for a in args)
+    if not multirun:
+        prepare(load_config(_overrides(args)))  # exit 2 before Hydra starts anything
+    from taskforge.hydra_app import launch
+
+    return launch(args)
+
+
+def _overrides(args: list[str]) -> list[str]:
+    """Plain ``key=value`` overrides (Hydra's own flags and ``hydra.*`` keys left out)."""
+    out = []
+    for a in args:
+        if a.startswith("-"):
+            raise ConfigError("arguments", "key=value overrides", a) if a not in (
+                "-m", "--multirun") else ConfigError("arguments", "no -m for check", a)
+        if "=" not in a:
+            raise ConfigError("arguments", "key=value overrides (e.g. task=dxl_reacher)", a)
+        if not a.lstrip("+~").startswith("hydra."):
+            out.append(a)
+    return out
+
+
+# -- plugins --------------------------------------------------------------------------------
+def cmd_plugins(args: list[str]) -> int:
+    from taskforge.registry import REGISTRY
+
+    if args:
+        raise ConfigError("plugins", "no arguments", " ".join(args))
+    entries = list(REGISTRY.all())
+    w_kind = max(len("kind"), *(len(e.kind) for e in entries))
+    w_name = max(len("name"), *(len(e.name) for e in entries))
+    print(f"{'kind':<{w_kind}}  {'name':<{w_name}}  origin")
+    for e in entries:
+        print(f"{e.kind:<{w_kind}}  {e.name:<{w_name}}  {e.origin}")
+    for f in REGISTRY.failures:
+        print(f"failed: entry point {f.entry_point!r} of {f.distribution}: {f.error}")
+    return 0
+
+
+# -- sim ------------------------------------------------------------------------------------
+def cmd_sim(args: list[str]) -> int:
+    import importlib
+
+    sims = simulators()
+    if not args or args[0].startswith("-"):
+        from taskforge.errors import UnknownNameError
+
+        raise UnknownNameError("sim", "simulator", args[0] if args else "", sims)
+    name = args[0]
+    if name not in sims:
+        from taskforge.errors import UnknownNameError
+
+        raise UnknownNameError("sim", "simulator", name, sims)
+    target = sims[name]
+    module_name, _, attr = target.partition(":")
+    module = importlib.import_module(module_name)
+    return int(getattr(module, attr or "main")(args[1:]) or 0)
+
+
+def simulators() -> dict[str, str]:
+    """Simulator name -> ``module[:function]``, built-in and from plugins."""
+    import importlib.metadata as md
+
+    out = dict(SIMULATORS)
+    for ep in md.entry_points(group=SIM_ENTRY_POINTS):
+        out.setdefault(ep.name, ep.value)
+    return out
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""Hydra configuration module of taskforge (task/, agent/ groups)."""

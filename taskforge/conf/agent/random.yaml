@@ -1,0 +1,2 @@
+# Uniform random actions.
+type: random

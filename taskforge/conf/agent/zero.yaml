@@ -1,0 +1,2 @@
+# Always the zero action (the trivial agent of the timing benchmark).
+type: zero

@@ -1,0 +1,105 @@
+"""Loading configs with Hydra's compose API, and the run-level params.
+
+Hydra errors (an unknown task or agent, a bad override) become ConfigError with the list of what
+exists and the closest match, so the CLI can print one line and exit 2.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import re
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+from taskforge.errors import ConfigError, UnknownNameError
+from taskforge.params import param
+
+CONFIG_MODULE = "taskforge.conf"
+GROUPS = ("task", "agent")
+
+
+@dataclass(frozen=True)
+class RunParams:
+    """The run-level keys of the root config."""
+
+    clock: Literal["sim", "wall"] = param("sim")
+    steps: int = param(5000, ge=1, doc="environment steps of the run")
+    seed: int = param(0, ge=0, le=2**31 - 1)
+    progress: bool = param(True)
+
+
+@contextlib.contextmanager
+def _hydra() -> Iterator[None]:
+    from hydra import initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+
+    if GlobalHydra.instance().is_initialized():
+        yield  # inside a Hydra app: its search path already includes ours
+        return
+    with initialize_config_module(config_module=CONFIG_MODULE, version_base=None):
+        yield
+
+
+def group_options(group: str) -> list[str]:
+    """Names of the configs in ``group`` (task files, agent files) on Hydra's search path."""
+    from hydra.core.global_hydra import GlobalHydra
+
+    with _hydra():
+        loader = GlobalHydra.instance().config_loader()
+        return sorted(loader.get_group_options(group))
+
+
+def load_config(overrides: Sequence[str] = ()):
+    """Compose the root config with command-line style ``overrides``; ConfigError if invalid."""
+    from hydra import compose
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    overrides = list(overrides)
+    with _hydra():
+        _check_group_choices(overrides)
+        try:
+            return compose(config_name="config", overrides=overrides)
+        except (HydraException, OmegaConfBaseException) as exc:
+            raise _hydra_error(exc) from None
+
+
+def _check_group_choices(overrides: list[str]) -> None:
+    for item in overrides:
+        m = re.fullmatch(r"\+?(task|agent)=([^,\s]+)", item)
+        if m:
+            group, choice = m.groups()
+            known = group_options(group)
+            if choice not in known:
+                hint = "is a plugin that provides it installed?" if group == "task" else ""
+                raise UnknownNameError(group, f"{group} config", choice, known, hint=hint)
+
+
+def _hydra_error(exc: Exception) -> ConfigError:
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    key = getattr(exc, "full_key", None) or "overrides"
+    m = re.search(r"Key '([^']+)' is not in struct", text) or re.search(
+        r"Could not override '([^']+)'", text)
+    if m:
+        key = m.group(1)
+    return ConfigError(str(key), "a valid override", hint=text)
+
+
+def run_params(cfg) -> RunParams:
+    """The validated run-level params of a composed root config."""
+    from omegaconf import OmegaConf
+
+    from taskforge.params import build_params
+
+    data = OmegaConf.to_container(cfg, resolve=False)
+    keys = {k: v for k, v in data.items() if k not in (*GROUPS, "hydra")}
+    return build_params(RunParams, keys, "")
+
+
+def load_task(name: str = "dxl_reacher", overrides: Sequence[str] = ()):
+    """Compose and validate task ``name`` (with ``task.``-prefixed overrides) into a Task."""
+    from taskforge.compose import compose_task
+
+    cfg = load_config([f"task={name}", *overrides])
+    return compose_task(cfg.task)

@@ -1,0 +1,1 @@
+"""Dynamixel MX-64AT (Protocol 1.0) in current control: codec, driver, model, simulators."""

@@ -1,0 +1,193 @@
+"""The ``dxl_mx64`` device: a Dynamixel MX-64AT (Protocol 1.0) in current (torque) control.
+
+Packet fields (converted units, quantized exactly as the wire quantizes them): position_rad,
+velocity_rad_s, current_ma, load, voltage_v, temperature_c, error (the status error byte).
+Command field: goal_current_ma.
+
+Safety filter (every read-write cycle, on both clocks, before the command reaches the servo):
+the current is clamped to ``limits.current_ma``; above ``limits.temperature_c`` the current is
+zero; outside ``limits.angle_deg`` the command is replaced by one that pushes back inside with
+``limits.push_back_ma`` unless it already pushes inward harder.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from taskforge.devices.base import Command, Device, DeviceParams, FieldSpec, Packet, SimDevice
+from taskforge.devices.dxl import units
+from taskforge.errors import ConfigError
+from taskforge.params import param
+from taskforge.registry import register
+
+SERIAL_PREFIX = "serial://"
+_MAX_MA = units.MA_PER_TORQUE_UNIT * 1023  # the largest goal torque the protocol can express
+
+
+@dataclass(frozen=True)
+class DxlLimits:
+    current_ma: float = param(100.0, gt=0.0, le=_MAX_MA, unit="mA")
+    """Largest |goal current| that reaches the servo."""
+    angle_deg: tuple[float, float] = param((-180.0, 180.0), ge=-180.0, le=180.0, unit="deg")
+    """Allowed position range; outside it the filter pushes back."""
+    temperature_c: float = param(60.0, gt=0.0, le=80.0, unit="C")
+    """Above this temperature the current is zero."""
+    push_back_ma: float = param(50.0, ge=0.0, le=_MAX_MA, unit="mA")
+    """Current used to push back inside the angle range."""
+
+
+@dataclass(frozen=True)
+class DxlSimParams:
+    position_deg: float = param(0.0, ge=-180.0, le=180.0, unit="deg")
+    """Initial horn position of the simulator."""
+    ambient_c: float = param(25.0, ge=-20.0, le=60.0, unit="C")
+    """Ambient (and initial) temperature of the simulator."""
+    corrupt_rate: float = param(0.0, ge=0.0, le=1.0)
+    """Protocol server only: probability per reply byte of a flipped bit."""
+    drop_rate: float = param(0.0, ge=0.0, le=1.0)
+    """Protocol server only: probability per reply byte of dropping it."""
+
+
+@dataclass(frozen=True)
+class DxlParams(DeviceParams):
+    id: int = param(1, ge=0, le=253)
+    """Servo ID on the bus."""
+    baud: int = param(1_000_000, gt=0)
+    """Serial baud rate (the study ran 1,000,000)."""
+    status_timeout: float = param(0.005, gt=0.0, le=1.0, unit="s")
+    """How long to wait for a status packet."""
+    max_failures: int = param(10, ge=1, le=10_000)
+    """Consecutive failed cycles before a DeviceError."""
+    limits: DxlLimits = param(default_factory=DxlLimits)
+    sim: DxlSimParams = param(default_factory=DxlSimParams)
+
+
+_SPEED_MAX = 1023 * units.RAD_S_PER_SPEED_UNIT
+
+
+@register("device", "dxl_mx64")
+class DxlMX64(Device):
+    """Dynamixel MX-64AT, Protocol 1.0, current control (the study's DXL tasks)."""
+
+    Params = DxlParams
+    schedule = "polled"
+    packet_fields = (
+        FieldSpec("position_rad", "rad", -math.pi, math.pi, "Present Position"),
+        FieldSpec("velocity_rad_s", "rad/s", -_SPEED_MAX, _SPEED_MAX, "Present Speed"),
+        FieldSpec("current_ma", "mA", -9216.0, 9211.5, "Current (addr 68)"),
+        FieldSpec("load", "1", -1.0, 1.0, "Present Load, fraction"),
+        FieldSpec("voltage_v", "V", 0.0, 25.5, "Present Voltage"),
+        FieldSpec("temperature_c", "C", 0.0, 255.0, "Present Temperature"),
+        FieldSpec("error", "bits", 0.0, 127.0, "status packet error byte"),
+    )
+    command_fields = (FieldSpec("goal_current_ma", "mA", -_MAX_MA, _MAX_MA, "Goal Torque"),)
+
+    def __init__(self, params: DxlParams, *, name: str):
+        super().__init__(params, name=name)
+        lim = params.limits
+        self._imax = lim.current_ma
+        self._lo = math.radians(lim.angle_deg[0])
+        self._hi = math.radians(lim.angle_deg[1])
+        self._tmax = lim.temperature_c
+        self._push = min(lim.push_back_ma, lim.current_ma)
+
+    def validate(self, path: str) -> None:
+        t = self.params.transport
+        if t != "sim" and not (t.startswith(SERIAL_PREFIX) and len(t) > len(SERIAL_PREFIX)):
+            raise ConfigError(f"{path}.transport", "'sim' or 'serial://<port>'", t)
+        lo, hi = self.params.limits.angle_deg
+        if not lo < hi:
+            raise ConfigError(f"{path}.limits.angle_deg", "[low, high] with low < high", [lo, hi])
+
+    def safe_command(self) -> Command:
+        return (0.0,)
+
+    def command_limit(self, name: str) -> tuple[float, float] | None:
+        return (-self._imax, self._imax)
+
+    def filter(self, command: Command, packet: Packet | None) -> Command:
+        i = command[0]
+        if i != i:  # NaN never reaches the servo
+            return (0.0,)
+        imax = self._imax
+        i = imax if i > imax else (-imax if i < -imax else i)
+        if packet is not None:
+            if packet[6] >= self._tmax:
+                return (0.0,)
+            pos = packet[1]
+            if pos < self._lo and i < self._push:
+                i = self._push
+            elif pos > self._hi and i > -self._push:
+                i = -self._push
+        return (i,)
+
+    def make_sim(self, rng: np.random.Generator) -> SimDevice:
+        return DxlSim(self.params.sim)
+
+    def make_driver(self):
+        from taskforge.devices.dxl.driver import DxlDriver
+
+        p = self.params
+        return DxlDriver(p.transport[len(SERIAL_PREFIX):], dxl_id=p.id, baud=p.baud,
+                         timeout_s=p.status_timeout, max_failures=p.max_failures)
+
+    @contextlib.contextmanager
+    def serve(self) -> Iterator[DxlMX64]:
+        """Start the protocol server on a pty; yield this device reached through it."""
+        from taskforge.devices.dxl.server import serve_subprocess
+
+        s = self.params.sim
+        args = ["--id", str(self.params.id), "--position-deg", repr(s.position_deg),
+                "--ambient-c", repr(s.ambient_c), "--corrupt-rate", repr(s.corrupt_rate),
+                "--drop-rate", repr(s.drop_rate)]
+        with serve_subprocess(args) as (path, _proc):
+            params = dataclasses.replace(self.params, transport=SERIAL_PREFIX + path)
+            yield DxlMX64(params, name=self.name)
+
+    def describe(self) -> str:
+        lim = self.params.limits
+        return (f"{self.name}: dxl_mx64 id {self.params.id} on {self.transport}, rw cycle "
+                f"{self.rw_cycle * 1000:g} ms, |current| <= {lim.current_ma:g} mA, angle "
+                f"{list(lim.angle_deg)} deg, temperature < {lim.temperature_c:g} C")
+
+
+class DxlSim(SimDevice):
+    """In-process MX-64AT: the physics model, read back with the wire's quantization."""
+
+    def __init__(self, params: DxlSimParams):
+        from taskforge.devices.dxl.model import MX64Model
+
+        self.model = MX64Model(position_rad=math.radians(params.position_deg),
+                               temperature_c=params.ambient_c)
+        self.temperature_limit_c = 80.0  # the servo's own limit (control table addr 11 default)
+
+    def step(self, command: Command, dt: float) -> tuple[float, ...]:
+        self.model.step(command[0], dt)
+        return self.sense()
+
+    def sense(self) -> tuple[float, ...]:
+        m = self.model
+        temp = float(int(m.temperature_c))
+        error = float(units_error(temp, self.temperature_limit_c))
+        if error and m.torque_enabled:
+            m.torque_enabled = False  # the firmware's overheating shutdown
+        return (
+            units.ticks_to_rad(units.rad_to_ticks(m.position_rad)),
+            units.speed_to_rad_s(units.rad_s_to_speed(m.velocity_rad_s)),
+            units.current_to_ma(units.ma_to_current(m.current_ma)),
+            units.load_to_fraction(units.fraction_to_load(m.load)),
+            round(m.voltage_v, 1),
+            temp,
+            error,
+        )
+
+
+def units_error(temperature_c: float, limit_c: float) -> int:
+    """The status error byte the firmware would report (overheating bit only, here)."""
+    return 0x04 if temperature_c > limit_c else 0

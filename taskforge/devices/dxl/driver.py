@@ -1,0 +1,307 @@
+"""The real MX-64 (Protocol 1.0 firmware) driver over a serial port, as the study ran it.
+
+One read-write cycle is one READ of the 74-byte block at addresses 0..73, then one WRITE of Goal
+Torque (addr 71). Bytes are built and parsed only by :mod:`taskforge.devices.dxl.protocol`;
+this module only moves them and keeps score.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Callable
+from typing import Any
+
+import serial
+
+from taskforge.devices.base import Command, Driver
+from taskforge.devices.dxl import control_table as ct
+from taskforge.devices.dxl import protocol as p1
+from taskforge.devices.dxl import units
+from taskforge.errors import DeviceError
+
+MODEL_MX64 = 310
+#: Attempts per start-up exchange before open() gives up.
+SETUP_ATTEMPTS = 3
+STAT_KEYS = (
+    "ok",
+    "timeouts",
+    "checksum_errors",
+    "bad_replies",
+    "discarded_bytes",
+    "consecutive_failures",
+)
+_PORT_ERRORS = (OSError, serial.SerialException)
+
+
+class DxlDriver(Driver):
+    """:class:`~taskforge.devices.base.Driver` of one MX-64 in torque (current) control mode.
+
+    ``exchange((current_ma,))`` returns ``(position_rad, velocity_rad_s, current_ma, load,
+    voltage_v, temperature_c, error)`` or ``None`` after a recoverable failure (timeout, checksum
+    error, wrong id, short reply), counted in :attr:`stats`. ``max_failures`` consecutive failures,
+    or any error of the port itself, raise :class:`DeviceError`.
+
+    ``timeout_s`` bounds the wait for one status packet; a reply interleaved with noise may take
+    up to twice that. Nothing is opened before :meth:`open`, so an unopened driver pickles.
+    """
+
+    def __init__(
+        self,
+        port: str,
+        *,
+        dxl_id: int,
+        baud: int = 1_000_000,
+        timeout_s: float = 0.005,
+        max_failures: int = 10,
+        return_delay_zero: bool = True,
+    ):
+        if not 0 <= dxl_id <= p1.MAX_ID:
+            raise ValueError(f"dxl_id must be 0..{p1.MAX_ID}, got {dxl_id}")
+        if max_failures < 1:
+            raise ValueError(f"max_failures must be >= 1, got {max_failures}")
+        self.port = port
+        self.dxl_id = dxl_id
+        self.baud = baud
+        self.timeout_s = timeout_s
+        self.max_failures = max_failures
+        self.return_delay_zero = return_delay_zero
+        self.stats: dict[str, int] = dict.fromkeys(STAT_KEYS, 0)
+        self.status_return_level = 2
+        self._serial: serial.Serial | None = None
+        self._reader = p1.PacketReader("status")
+        self._read_frame = p1.encode_read(dxl_id, ct.BLOCK_START, ct.BLOCK_LENGTH)
+
+    def __getstate__(self) -> dict[str, Any]:
+        # A copy never shares the open port: it must open() its own.
+        state = self.__dict__.copy()
+        state["_serial"] = None
+        state["_reader"] = p1.PacketReader("status")
+        return state
+
+    @property
+    def is_open(self) -> bool:
+        return self._serial is not None
+
+    # -- lifecycle ----------------------------------------------------------------------------
+    def open(self) -> None:
+        """Open the port and put the servo in torque control mode at zero torque (idempotent)."""
+        if self._serial is not None:
+            return
+        try:
+            self._serial = serial.Serial(
+                self.port, self.baud, timeout=self.timeout_s, write_timeout=max(0.1, self.timeout_s)
+            )
+            self._serial.reset_input_buffer()
+        except _PORT_ERRORS as exc:
+            self._serial = None
+            raise DeviceError(self.port, f"cannot open serial port: {exc}") from exc
+        try:
+            self._configure()
+        except _PORT_ERRORS as exc:
+            self._close_port()
+            raise DeviceError(self.port, f"serial port failed during set-up: {exc}") from exc
+        except BaseException:
+            self._close_port()
+            raise
+
+    def _configure(self) -> None:
+        """The study's start-up sequence (each exchange retried a few times)."""
+        # The Status Return Level is unknown until the block is read, so this first WRITE may go
+        # unacknowledged; the block read next shows whether it took effect.
+        self._transact(self._write_frame("torque_control_mode_enable", 1), 0)
+        block = self._setup_exchange(self._read_frame, ct.BLOCK_LENGTH).params
+        model = ct.read_field(block, "model_number")
+        if model != MODEL_MX64:
+            raise DeviceError(
+                self.port, f"id {self.dxl_id} is model {model}, expected MX-64 ({MODEL_MX64})"
+            )
+        self.status_return_level = ct.read_field(block, "status_return_level")
+        if ct.read_field(block, "torque_control_mode_enable") != 1:
+            self._setup_write("torque_control_mode_enable", 1)
+        if self.return_delay_zero and ct.read_field(block, "return_delay_time") != 0:
+            self._setup_write("return_delay_time", 0)
+        for limit in ("cw_angle_limit", "ccw_angle_limit"):
+            if ct.read_field(block, limit) != 0:
+                self._setup_write(limit, 0)
+        self._setup_write("goal_torque", 0)
+
+    def close(self) -> None:
+        """Zero goal torque, leave torque control mode and close the port; never raises."""
+        if self._serial is None:
+            return
+        self.send_safe()
+        self._quiet(lambda: self._write_field("torque_control_mode_enable", 0))
+        self._close_port()
+
+    def send_safe(self) -> None:
+        """WRITE goal torque 0; never raises (failures are counted in :attr:`stats`)."""
+        if self._serial is not None:
+            self._quiet(lambda: self._write_field("goal_torque", 0))
+
+    # -- the read-write cycle -----------------------------------------------------------------
+    def exchange(self, command: Command) -> tuple[float, ...] | None:
+        """READ the block, then WRITE Goal Torque for ``command[0]`` mA.
+
+        The WRITE is skipped when the READ failed, so a failing cycle stays within one timeout.
+        A missing or bad acknowledgement of the WRITE is counted but does not discard the packet.
+        """
+        ser = self._require_open()
+        try:
+            status, cause = self._transact(self._read_frame, ct.BLOCK_LENGTH)
+            if status is None:
+                return self._fail(cause)
+            self.stats["ok"] += 1
+            self.stats["consecutive_failures"] = 0
+            torque = units.ma_to_goal_torque(float(command[0]))
+            self._write_field("goal_torque", torque)
+        except _PORT_ERRORS as exc:
+            self._close_port(ser)
+            raise DeviceError(self.port, f"serial port failed: {exc}") from exc
+        return _fields(status)
+
+    def _fail(self, cause: str) -> None:
+        self.stats["consecutive_failures"] += 1
+        count = self.stats["consecutive_failures"]
+        if count >= self.max_failures:
+            raise DeviceError(
+                self.port,
+                f"no valid status packet from id {self.dxl_id} for {count} consecutive reads "
+                f"(last: {cause})",
+            )
+        return None
+
+    # -- exchanges ----------------------------------------------------------------------------
+    def _write_frame(self, name: str, value: int) -> bytes:
+        entry = ct.TABLE[name]
+        return p1.encode_write(self.dxl_id, entry.address, ct.encode_field(name, value))
+
+    def _write_field(self, name: str, value: int) -> p1.StatusPacket | None:
+        """WRITE one control-table field; consume its status reply if the servo sends one."""
+        frame = self._write_frame(name, value)
+        if self.status_return_level < 2:
+            self._send(frame)
+            return None
+        return self._transact(frame, 0)[0]
+
+    def _setup_write(self, name: str, value: int) -> None:
+        """A start-up WRITE, retried until acknowledged (if the servo acknowledges WRITEs)."""
+        frame = self._write_frame(name, value)
+        if self.status_return_level < 2:
+            self._send(frame)
+        else:
+            self._setup_exchange(frame, 0)
+
+    def _setup_exchange(self, frame: bytes, n_params: int) -> p1.StatusPacket:
+        """One start-up exchange, retried on timeout or bad reply; DeviceError when all fail."""
+        cause = "no attempt"
+        for _ in range(SETUP_ATTEMPTS):
+            status, cause = self._transact(frame, n_params)
+            if status is not None:
+                return status
+        raise DeviceError(
+            self.port,
+            f"id {self.dxl_id} did not answer {frame.hex(' ')} after {SETUP_ATTEMPTS} tries "
+            f"(last: {cause})",
+        )
+
+    def _transact(self, frame: bytes, n_params: int) -> tuple[p1.StatusPacket | None, str]:
+        """Send ``frame`` and wait for our status with ``n_params`` parameters.
+
+        Returns ``(status, "")`` or ``(None, cause)`` after counting the failure and resyncing.
+        """
+        self._send(frame)
+        status, cause = self._receive(n_params)
+        if status is None:
+            self._resync()
+        return status, cause
+
+    def _send(self, frame: bytes) -> None:
+        ser = self._require_open()
+        ser.write(frame)
+
+    def _receive(self, n_params: int) -> tuple[p1.StatusPacket | None, str]:
+        ser = self._require_open()
+        reader = self._reader
+        checksum_before = reader.checksum_errors
+        discarded_before = reader.discarded_bytes
+        try:
+            packets = self._read_packets(ser, 4 + p1.MIN_LEN + n_params, checksum_before)
+        finally:
+            self.stats["discarded_bytes"] += reader.discarded_bytes - discarded_before
+        if not packets:
+            if reader.checksum_errors > checksum_before:
+                self.stats["checksum_errors"] += 1
+                return None, "checksum error"
+            self.stats["timeouts"] += 1
+            return None, "timeout"
+        status = packets[0]
+        if len(packets) > 1 or status.id != self.dxl_id or len(status.params) != n_params:
+            self.stats["bad_replies"] += 1
+            return None, (
+                f"unexpected reply (id {status.id}, {len(status.params)} parameter bytes, "
+                f"{len(packets)} packet(s))"
+            )
+        return status, ""
+
+    def _read_packets(self, ser: serial.Serial, frame_size: int, checksum_before: int) -> list:
+        """Read until the reader yields a packet, the deadline passes or the reply is lost."""
+        reader = self._reader
+        deadline = time.monotonic() + self.timeout_s
+        want = frame_size
+        while True:
+            chunk = ser.read(want)
+            packets = reader.feed(chunk)
+            if packets:
+                return packets
+            # A short read means pyserial's own timeout expired with the line quiet.
+            if len(chunk) < want or time.monotonic() >= deadline:
+                return []
+            waiting = ser.in_waiting
+            # A corrupted frame and nothing else on the line: the one reply is lost, do not wait.
+            if reader.checksum_errors > checksum_before and not waiting and not reader.pending:
+                return []
+            want = max(1, waiting, frame_size - reader.pending)
+
+    def _resync(self) -> None:
+        """Drop buffered input so a late or partial reply cannot confuse the next exchange."""
+        ser = self._require_open()
+        dropped = self._reader.pending + ser.in_waiting
+        ser.reset_input_buffer()
+        self._reader.reset()
+        self.stats["discarded_bytes"] += dropped
+
+    # -- helpers ------------------------------------------------------------------------------
+    def _require_open(self) -> serial.Serial:
+        if self._serial is None:
+            raise DeviceError(self.port, "driver is not open (call open() first)")
+        return self._serial
+
+    def _quiet(self, action: Callable[[], object]) -> None:
+        """Run a best-effort exchange; count instead of raising."""
+        try:
+            action()
+        except Exception:
+            self.stats["bad_replies"] += 1
+
+    def _close_port(self, ser: serial.Serial | None = None) -> None:
+        ser = ser or self._serial
+        self._serial = None
+        self._reader.reset()
+        if ser is not None:
+            with contextlib.suppress(Exception):
+                ser.close()
+
+
+def _fields(status: p1.StatusPacket) -> tuple[float, ...]:
+    """Packet fields of the 74-byte block of a READ from address 0."""
+    block = status.params
+    return (
+        units.ticks_to_rad(ct.read_field(block, "present_position")),
+        units.speed_to_rad_s(ct.read_field(block, "present_speed")),
+        units.current_to_ma(ct.read_field(block, "current")),
+        units.load_to_fraction(ct.read_field(block, "present_load")),
+        ct.read_field(block, "present_voltage") / 10.0,
+        float(ct.read_field(block, "present_temperature")),
+        float(status.error),
+    )

@@ -1,0 +1,224 @@
+"""``TimedEnv``: the one gymnasium env class for every task.
+
+One step, in order: normalized action -> action map -> device command (the runtime applies the
+device's safety filter every read-write cycle) -> wait for the cycle boundary -> newest packets ->
+observation terms -> reward terms (weighted sum x reward scale) -> termination terms -> ``info``.
+
+Reset: the reset procedure runs (each step when its ``when`` condition on the previous episode's
+outcome holds), the targets are drawn, the step schedule re-phases, and the first observation is
+taken one action cycle later, so it is built only from packets newer than the reset's end.
+
+Seeds: ``reset(seed=s)`` seeds the targets, the reset steps and (on the simulated clock) restarts
+the simulators from their initial state, so the same seed repeats the same episode exactly. On the
+wall clock the robot's physical state is what it is; the seed still fixes targets and resets.
+
+``info`` of every step: ``cycle``, ``lateness`` (s), ``missed`` (cycles), ``packet_age``
+(device -> age of its newest packet at the observation, s), ``reward_terms`` (term -> its
+scaled, weighted contribution) and, on the last step, ``reason``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from taskforge.compose import Task
+from taskforge.errors import RunStopped
+from taskforge.parts import ResetContext, StepState
+from taskforge.runtime.base import Runtime
+
+
+class TimedEnv(gym.Env):
+    """A composed task as a gymnasium env (see the module docstring for the contract)."""
+
+    metadata = {"render_modes": []}  # noqa: RUF012 - gymnasium's convention
+
+    def __init__(self, task: Task, *, clock: str = "sim", runtime: Runtime | None = None):
+        if clock not in ("sim", "wall"):
+            raise ValueError(f"clock must be 'sim' or 'wall', not {clock!r}")
+        self.task = task
+        self.clock = clock
+        self._runtime = runtime
+        self._stack = contextlib.ExitStack()
+        low = np.array([v for s in task.layout for v in s.low], dtype=np.float32)
+        high = np.array([v for s in task.layout for v in s.high], dtype=np.float32)
+        self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
+        n = len(task.actions)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(n,), dtype=np.float32)
+        self.layout = {s.name: (s.start, s.stop) for s in task.layout}
+        self._devices = list(task.devices.values())
+        self._holds = [tuple(d.hold_command()) for d in self._devices]
+        self._safes = [tuple(d.safe_command()) for d in self._devices]
+        # Action map, grouped by device: (action index, command index, mid, half range).
+        self._amap = [
+            [(k, a.command, (a.high + a.low) / 2.0, (a.high - a.low) / 2.0)
+             for k, a in enumerate(task.actions) if a.device == i]
+            for i in range(len(self._devices))
+        ]
+        self._zero = [0.0] * n
+        self._state: StepState | None = None
+        self._last: dict[str, bool] = {"first": True}
+        self._done = True
+        self._scale = task.timing.reward_scale
+        self._terms = [(r.name, r.weight * self._scale, r.term) for r in task.rewards]
+        self._names = [d.name for d in self._devices]
+        self.missed_total = 0
+        #: device counters of the runtime, kept when the env closes
+        self.last_telemetry: dict = {}
+
+    # -- runtime ----------------------------------------------------------------------------
+    @property
+    def runtime(self) -> Runtime:
+        if self._runtime is None:
+            raise RuntimeError("the env has not been reset yet")
+        return self._runtime
+
+    def _start(self, seed: int) -> None:
+        if self._runtime is None:
+            self._runtime = make_runtime(self.task, self.clock, seed=seed, stack=self._stack)
+        self._runtime.start()
+        bufs = [self._runtime.buffer(i) for i in range(len(self._devices))]
+        self._state = StepState(bufs, self.task.targets, list(self._zero), list(self._zero))
+
+    # -- gymnasium API ----------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if self._runtime is None:
+            self._start(int(self.np_random.integers(2**31)) if seed is None else seed)
+        elif seed is not None and hasattr(self._runtime, "restart"):
+            self._runtime.restart(seed)
+            self._last = {"first": True}
+        rt, st = self._runtime, self._state
+        self._hold_all(self._holds)
+        ctx = ResetContext(rt, {n: i for i, n in enumerate(self._names)}, self.task.devices,
+                           self.task.targets, self.np_random, dict(self._last), [])
+        for entry in self.task.reset:
+            if entry.condition is None or entry.condition(self._last):
+                entry.step.run(ctx)
+        for target in self.task.targets.values():
+            target.draw(self.np_random)
+        self._hold_all(self._holds)
+        rt.rephase()
+        rt.wait_cycle()  # the first observation: packets newer than the reset's end
+        rt.check()
+        st.step, st.t, st.now = 0, 0.0, rt.now()
+        st.action, st.prev_action, st.outcome = list(self._zero), list(self._zero), {}
+        for part in (*self.task.observations, *(r.term for r in self.task.rewards),
+                     *self.task.terminations):
+            part.reset(st)
+        self._done = False
+        return self._observe(st), {"packet_age": self._ages(st.now), "reset_log": ctx.log}
+
+    def step(self, action: Any):
+        if self._done:
+            raise RuntimeError("step() called on a finished episode: call reset() first")
+        rt, st = self._runtime, self._state
+        a = self._clip(action)
+        for i, dims in enumerate(self._amap):
+            cmd = list(self._holds[i])
+            for k, c, mid, half in dims:
+                cmd[c] = mid + half * a[k]
+            rt.send(i, tuple(cmd))
+        timing = rt.wait_cycle()
+        rt.check()
+        st.prev_action = st.action
+        st.action = a
+        st.step += 1
+        st.t = st.step * self.task.timing.action_cycle
+        st.now = rt.now()
+        obs = self._observe(st)
+        reward, parts = 0.0, {}
+        for name, w, term in self._terms:
+            v = w * term.compute(st)
+            parts[name] = v
+            reward += v
+        terminated = truncated = False
+        reason = None
+        for term in self.task.terminations:
+            why = term.check(st)
+            if why is not None:
+                if term.fatal:
+                    self._finish(True, False)
+                    raise RunStopped(why)
+                reason = reason or why
+                if term.truncates:
+                    truncated = True
+                else:
+                    terminated = True
+        self.missed_total += timing.missed
+        info = {"cycle": timing.cycle, "lateness": timing.lateness, "missed": timing.missed,
+                "packet_age": self._ages(st.now), "reward_terms": parts}
+        if terminated or truncated:
+            info["reason"] = reason
+            self._finish(terminated, truncated)
+        return obs, reward, terminated, truncated, info
+
+    def close(self) -> None:
+        try:
+            if self._runtime is not None:
+                self.last_telemetry = self._runtime.telemetry()
+                self._runtime.close()
+        finally:
+            self._stack.close()
+            self._runtime = None
+            self._done = True
+
+    # -- helpers ----------------------------------------------------------------------------
+    def _clip(self, action: Any) -> list[float]:
+        out = []
+        for x in np.asarray(action, dtype=np.float64).reshape(-1).tolist():
+            if not math.isfinite(x):
+                self._hold_all(self._safes)
+                raise ValueError(f"action {action!r} is not finite; the devices were stopped")
+            out.append(1.0 if x > 1.0 else (-1.0 if x < -1.0 else x))
+        if len(out) != len(self._zero):
+            raise ValueError(f"action has {len(out)} values, the task has {len(self._zero)}")
+        return out
+
+    def _observe(self, st: StepState) -> np.ndarray:
+        values: list[float] = []
+        for term in self.task.observations:
+            values.extend(term.compute(st))
+        return np.array(values, dtype=np.float32)
+
+    def _ages(self, now: float) -> dict[str, float]:
+        rt = self._runtime
+        out = {}
+        for i, name in enumerate(self._names):
+            p = rt.buffer(i).latest()
+            out[name] = math.inf if p is None else now - p[0]
+        return out
+
+    def _hold_all(self, commands: list[tuple]) -> None:
+        for i, cmd in enumerate(commands):
+            self._runtime.send(i, cmd)
+
+    def _finish(self, terminated: bool, truncated: bool) -> None:
+        self._done = True
+        self._hold_all(self._holds)
+        self._last = {"terminated": terminated, "truncated": truncated, **self._state.outcome}
+
+
+def make_runtime(task: Task, clock: str, *, seed: int, stack: contextlib.ExitStack) -> Runtime:
+    """The runtime for ``task``: simulators in process, or device loops on the wall clock.
+
+    On the wall clock, a device whose transport is ``sim`` is reached through its protocol
+    server (a pty or loopback TCP server started here and stopped with ``stack``), so the real
+    driver runs end to end.
+    """
+    devices = list(task.devices.values())
+    if clock == "sim":
+        from taskforge.runtime.sim import SimRuntime
+
+        return SimRuntime(devices, task.timing.action_cycle, seed=seed)
+    from taskforge.runtime.wall import WallRuntime
+
+    served = [stack.enter_context(d.serve()) if d.is_sim else d for d in devices]
+    timeout = min(d.params.command_timeout for d in devices)
+    runtime = WallRuntime(served, task.timing.action_cycle, command_timeout=timeout)
+    stack.callback(runtime.close)
+    return runtime

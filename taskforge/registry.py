@@ -1,0 +1,203 @@
+"""The plugin registry: named parts of seven kinds, built-in or from third-party distributions.
+
+* Built-in parts register when their package is imported; the registry imports those packages on
+  the first lookup (never at ``import taskforge``).
+* Third-party parts come from entry points in the group ``taskforge.plugins``. An entry point's
+  name is the name of the part it provides (``dxl_x = my_plugin.devices:register``), so a lookup of
+  an unknown name loads only the entry points of that name. Its value is a module (registering its
+  parts on import, with :func:`register`) or a callable taking the :class:`Registry`.
+* Registration checks the part's interface (subclass of the kind's base class, a ``Params``
+  dataclass whose field types the validator understands) at registration time, not at first use.
+
+A plugin that fails to load is reported with its distribution's name and does not break the other
+plugins or the built-ins.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.metadata as md
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+from taskforge.errors import PluginError, UnknownNameError
+from taskforge.params import check_params_class
+
+KINDS = ("device", "observation", "reward", "termination", "target", "reset", "agent")
+ENTRY_POINT_GROUP = "taskforge.plugins"
+BUILTIN = "built-in"
+
+#: Packages whose import registers the built-in parts.
+_BUILTIN_MODULES = (
+    "taskforge.devices.dxl.device",
+    "taskforge.sensors.terms",
+    "taskforge.rewards.terms",
+    "taskforge.rewards.terminations",
+    "taskforge.targets.generators",
+    "taskforge.resets.steps",
+    "taskforge.agents.scripted",
+)
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One registered part."""
+
+    kind: str
+    name: str
+    cls: type
+    origin: str  #: "built-in" or "<distribution> <version>"
+
+    @property
+    def doc(self) -> str:
+        return (self.cls.__doc__ or "").strip().splitlines()[0] if self.cls.__doc__ else ""
+
+
+@dataclass(frozen=True)
+class PluginFailure:
+    """An entry point that could not be loaded."""
+
+    entry_point: str
+    distribution: str
+    error: str
+
+
+class Registry:
+    """Parts by kind and name. Use the module-level :data:`REGISTRY`."""
+
+    def __init__(self) -> None:
+        self._parts: dict[str, dict[str, Entry]] = {k: {} for k in KINDS}
+        self._builtins_loaded = False
+        self._loaded_eps: set[str] = set()
+        self.failures: list[PluginFailure] = []
+        self._origin = BUILTIN
+
+    # -- registration -----------------------------------------------------------------------
+    def register(self, kind: str, name: str) -> Callable[[type], type]:
+        """Class decorator: register ``cls`` as part ``name`` of ``kind``."""
+
+        def deco(cls: type) -> type:
+            self.add(kind, name, cls)
+            return cls
+
+        return deco
+
+    def add(self, kind: str, name: str, cls: type) -> None:
+        """Register ``cls``; raise PluginError if it does not satisfy the kind's interface."""
+        if kind not in KINDS:
+            raise PluginError(f"unknown part kind {kind!r} (kinds: {', '.join(KINDS)})")
+        if not isinstance(name, str) or not name.isidentifier():
+            raise PluginError(f"{kind} name {name!r} must be an identifier")
+        _check_interface(kind, name, cls)
+        existing = self._parts[kind].get(name)
+        if existing is not None and existing.cls is not cls:
+            raise PluginError(
+                f"{kind} {name!r} is already registered by {existing.origin}",
+                distribution=None if self._origin == BUILTIN else self._origin,
+            )
+        self._parts[kind][name] = Entry(kind, name, cls, self._origin)
+
+    # -- lookup -----------------------------------------------------------------------------
+    def get(self, kind: str, name: str, path: str = "") -> type:
+        """The class of part ``name``; UnknownNameError (listing the known ones) if absent."""
+        self.load_builtins()
+        entry = self._parts[kind].get(name)
+        if entry is None:
+            self._load_entry_points(name)
+            entry = self._parts[kind].get(name)
+        if entry is None:
+            hint = self._failure_hint(name)
+            raise UnknownNameError(path or kind, kind, name, self._parts[kind], hint=hint)
+        return entry.cls
+
+    def entry(self, kind: str, name: str) -> Entry:
+        self.get(kind, name)
+        return self._parts[kind][name]
+
+    def names(self, kind: str) -> list[str]:
+        self.load_builtins()
+        return sorted(self._parts[kind])
+
+    def all(self) -> Iterator[Entry]:
+        """Every part, loading every plugin first (for ``taskforge plugins``)."""
+        self.load_builtins()
+        self._load_entry_points(None)
+        for kind in KINDS:
+            yield from (self._parts[kind][n] for n in sorted(self._parts[kind]))
+
+    # -- loading ----------------------------------------------------------------------------
+    def load_builtins(self) -> None:
+        if self._builtins_loaded:
+            return
+        self._builtins_loaded = True
+        for module in _BUILTIN_MODULES:
+            importlib.import_module(module)
+
+    def _load_entry_points(self, name: str | None) -> None:
+        for ep in md.entry_points(group=ENTRY_POINT_GROUP):
+            if (name is not None and ep.name != name) or _ep_key(ep) in self._loaded_eps:
+                continue
+            self._loaded_eps.add(_ep_key(ep))
+            self._load_one(ep)
+
+    def _load_one(self, ep: md.EntryPoint) -> None:
+        dist = ep.dist.name if ep.dist is not None else "unknown distribution"
+        version = ep.dist.version if ep.dist is not None else ""
+        self._origin = f"{dist} {version}".strip()
+        try:
+            obj = ep.load()
+            if callable(obj) and not isinstance(obj, type):
+                obj(self)
+        except Exception as exc:  # a broken plugin must not break taskforge
+            self.failures.append(PluginFailure(ep.name, dist, f"{type(exc).__name__}: {exc}"))
+        finally:
+            self._origin = BUILTIN
+
+    def _failure_hint(self, name: str) -> str:
+        for f in self.failures:
+            if f.entry_point == name:
+                return f"plugin {f.distribution!r} provides it but failed to load: {f.error}"
+        return ""
+
+
+def _ep_key(ep: md.EntryPoint) -> str:
+    return f"{ep.name}={ep.value}"
+
+
+def _check_interface(kind: str, name: str, cls: Any) -> None:
+    base = _base_class(kind)
+    owner = f"{kind} {name!r}"
+    if not (isinstance(cls, type) and issubclass(cls, base)):
+        raise PluginError(f"{owner}: must be a subclass of {base.__module__}.{base.__name__}")
+    params = getattr(cls, "Params", None)
+    if params is None:
+        raise PluginError(f"{owner}: has no Params dataclass")
+    check_params_class(params, owner)
+    missing = sorted(getattr(cls, "__abstractmethods__", ()))
+    if missing:
+        raise PluginError(f"{owner}: does not implement {', '.join(missing)}")
+
+
+def _base_class(kind: str) -> type:
+    if kind == "device":
+        from taskforge.devices.base import Device
+
+        return Device
+    if kind == "agent":
+        from taskforge.agents.base import Agent
+
+        return Agent
+    from taskforge import parts
+
+    return {
+        "observation": parts.ObservationTerm,
+        "reward": parts.RewardTerm,
+        "termination": parts.TerminationTerm,
+        "target": parts.Target,
+        "reset": parts.ResetStep,
+    }[kind]
+
+
+REGISTRY = Registry()
+register = REGISTRY.register

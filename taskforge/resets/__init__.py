@@ -1,0 +1,1 @@
+"""resets parts of taskforge (registered on import of their modules)."""

@@ -1,0 +1,140 @@
+"""Reset steps: closed-loop moves and waits run between episodes, on either clock.
+
+Each step drives devices through the runtime (``send`` + ``advance`` one read-write cycle at a
+time), so the same code runs on the simulated clock and against a real robot.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+from taskforge.errors import ConfigError, ResetFailed
+from taskforge.params import param
+from taskforge.parts import BuildContext, ResetContext, ResetStep
+from taskforge.registry import register
+
+
+def _command_index(ctx: BuildContext, device: str, command: str, path: str) -> int:
+    _, dev = ctx.device(device, f"{path}.device")
+    names = dev.command_names()
+    if command not in names:
+        from taskforge.errors import UnknownNameError
+
+        raise UnknownNameError(f"{path}.command", f"command of {device!r}", command, names)
+    return names.index(command)
+
+
+@dataclass(frozen=True)
+class MoveToParams:
+    device: str = param(doc="device to move")
+    position_deg: float = param(ge=-360.0, le=360.0, unit="deg", doc="where to go")
+    field: str = param("position_rad", doc="position field (radians)")
+    command: str = param("goal_current_ma", doc="command field the controller drives")
+    gain: float = param(161.0, gt=0.0, doc="P gain, command units per radian")
+    max_command: float = param(100.0, gt=0.0, doc="|command| limit of the controller")
+    tolerance_rad: float = param(0.017, gt=0.0, unit="rad")
+    timeout_s: float = param(5.0, gt=0.0, le=600.0, unit="s")
+    on_timeout: Literal["warn", "fail"] = param("warn", doc="warn and go on, or fail the run")
+
+
+@register("reset", "move_to")
+class MoveTo(ResetStep):
+    """P-controller move to a position, until within tolerance or the timeout."""
+
+    Params = MoveToParams
+
+    def __init__(self, params: MoveToParams, ctx: BuildContext, *, path: str):
+        super().__init__(params, ctx, path=path)
+        self._dev, self._idx = ctx.field(params.device, params.field, f"{path}.field",
+                                         f"{path}.device")
+        self._cmd = _command_index(ctx, params.device, params.command, path)
+        dev = ctx.devices[params.device]
+        self._hold = list(dev.hold_command())
+        self._rw = dev.rw_cycle
+        self.goal = math.radians(params.position_deg)
+
+    def run(self, ctx: ResetContext) -> None:
+        p, rt = self.params, ctx.runtime
+        t_end = rt.now() + p.timeout_s
+        err = math.inf
+        while rt.now() < t_end:
+            err = self.goal - rt.buffer(self._dev).latest()[self._idx]
+            if abs(err) < p.tolerance_rad:
+                break
+            u = max(-p.max_command, min(p.max_command, p.gain * err))
+            cmd = list(self._hold)
+            cmd[self._cmd] = u
+            rt.send(self._dev, tuple(cmd))
+            rt.advance(self._rw)
+        rt.send(self._dev, tuple(self._hold))
+        if abs(err) >= p.tolerance_rad:
+            msg = (f"move_to {p.device} {p.position_deg:g} deg: still {math.degrees(err):.1f} "
+                   f"deg away after {p.timeout_s:g} s")
+            if p.on_timeout == "fail":
+                raise ResetFailed(msg)
+            ctx.log.append(msg)
+
+
+@dataclass(frozen=True)
+class WaitCoolParams:
+    device: str = param(doc="device to watch")
+    below_c: float = param(50.0, gt=0.0, unit="C", doc="wait until the temperature is below")
+    field: str = param("temperature_c", doc="temperature field")
+    timeout_s: float = param(1800.0, gt=0.0, unit="s", doc="fail the run after this long")
+    poll_s: float = param(1.0, gt=0.0, unit="s")
+
+
+@register("reset", "wait_cool")
+class WaitCool(ResetStep):
+    """Hold the device safe while it is too hot (the study paused resets above 50 C)."""
+
+    Params = WaitCoolParams
+
+    def __init__(self, params: WaitCoolParams, ctx: BuildContext, *, path: str):
+        super().__init__(params, ctx, path=path)
+        self._dev, self._idx = ctx.field(params.device, params.field, f"{path}.field",
+                                         f"{path}.device")
+        self._safe = ctx.devices[params.device].safe_command()
+
+    def run(self, ctx: ResetContext) -> None:
+        p, rt = self.params, ctx.runtime
+        temp = rt.buffer(self._dev).latest()[self._idx]
+        if temp < p.below_c:
+            return
+        ctx.log.append(f"{p.device} at {temp:g} C: waiting to cool below {p.below_c:g} C")
+        t_end = rt.now() + p.timeout_s
+        rt.send(self._dev, self._safe)
+        while temp >= p.below_c:
+            if rt.now() >= t_end:
+                raise ResetFailed(f"{p.device} still at {temp:g} C after {p.timeout_s:g} s")
+            rt.advance(p.poll_s)
+            rt.send(self._dev, self._safe)
+            temp = rt.buffer(self._dev).latest()[self._idx]
+
+
+@dataclass(frozen=True)
+class StopParams:
+    device: str = param(doc="device to stop")
+    duration_s: float = param(0.0, ge=0.0, le=60.0, unit="s", doc="then hold this long")
+
+
+@register("reset", "stop")
+class Stop(ResetStep):
+    """Command the device's safe state and hold it for ``duration_s``."""
+
+    Params = StopParams
+
+    def __init__(self, params: StopParams, ctx: BuildContext, *, path: str):
+        super().__init__(params, ctx, path=path)
+        self._dev, dev = ctx.device(params.device, f"{path}.device")
+        self._safe = dev.safe_command()
+        if params.duration_s and params.duration_s < dev.rw_cycle:
+            raise ConfigError(f"{path}.duration_s", f"0 or at least one rw cycle ({dev.rw_cycle})",
+                              params.duration_s)
+
+    def run(self, ctx: ResetContext) -> None:
+        ctx.runtime.send(self._dev, self._safe)
+        if self.params.duration_s:
+            ctx.runtime.advance(self.params.duration_s)

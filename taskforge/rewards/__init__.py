@@ -1,0 +1,1 @@
+"""rewards parts of taskforge (registered on import of their modules)."""

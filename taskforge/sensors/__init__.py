@@ -1,0 +1,1 @@
+"""sensors parts of taskforge (registered on import of their modules)."""

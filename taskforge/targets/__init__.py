@@ -1,0 +1,1 @@
+"""targets parts of taskforge (registered on import of their modules)."""
