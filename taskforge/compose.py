@@ -8,7 +8,7 @@ opened later, by a runtime, only once a Task exists.
 The task file's top-level keys (all under ``task.`` in the composed Hydra config):
 
 ``name``          display name, also the gymnasium id ``taskforge/<name>-v0``
-``timing``        ``action_cycle`` (s), ``episode`` (s), ``reward_scale``, ``reward_reference_cycle``
+``timing``        ``action_cycle``, ``episode`` (s), ``reward_scale``, ``reward_reference_cycle``
 ``devices``       mapping name -> ``{type: <device>, ...device params}``
 ``actions``       list of ``{device, command, range: [low, high]}``, one per action dimension
 ``targets``       mapping name -> ``{type: <target>, ...params}``
@@ -187,7 +187,7 @@ def _timing(data: Any, path: str) -> Timing:
     scale = tp.reward_scale
     if tp.reward_reference_cycle is not None:
         scale *= tp.action_cycle / tp.reward_reference_cycle
-    steps = int(math.floor(tp.episode / tp.action_cycle + 1e-6))
+    steps = math.floor(tp.episode / tp.action_cycle + 1e-6)
     return Timing(tp.action_cycle, tp.episode, scale, steps)
 
 

@@ -42,7 +42,7 @@ class Timing:
 
     def cycles(self, rw_cycle: float) -> int:
         """Read-write cycles per action cycle."""
-        return int(round(self.action_cycle / rw_cycle))
+        return round(self.action_cycle / rw_cycle)
 
 
 @dataclass
@@ -105,7 +105,7 @@ class _Part(abc.ABC):
         self.params = params
         self.path = path
 
-    def reset(self, state: StepState) -> None:  # noqa: B027 - optional hook
+    def reset(self, state: StepState) -> None:
         """Called at the start of each episode, after the targets are drawn."""
 
 

@@ -54,12 +54,12 @@ class Agent(abc.ABC):
         self.spec = spec
         self.rng = np.random.default_rng(seed)
 
-    def reset(self, obs: np.ndarray, info: dict) -> None:  # noqa: B027 - optional hook
+    def reset(self, obs: np.ndarray, info: dict) -> None:
         """Called with the first observation of each episode."""
 
     @abc.abstractmethod
     def act(self, obs: np.ndarray, info: dict) -> np.ndarray:
         """The normalized action for ``obs``."""
 
-    def observe(self, obs, action, reward, terminated, truncated, info) -> None:  # noqa: B027
+    def observe(self, obs, action, reward, terminated, truncated, info) -> None:
         """Called after each step (learners store the transition)."""

@@ -13,9 +13,9 @@ from taskforge.registry import register
 
 @dataclass(frozen=True)
 class PidParams:
-    kp: float = param(400.0, ge=0.0, doc="proportional gain, command units per radian")
+    kp: float = param(3000.0, ge=0.0, doc="proportional gain, command units per radian")
     ki: float = param(0.0, ge=0.0, doc="integral gain, command units per radian second")
-    kd: float = param(40.0, ge=0.0, doc="derivative gain on velocity, units per rad/s")
+    kd: float = param(150.0, ge=0.0, doc="derivative gain on velocity, units per rad/s")
     position: str = param("dxl.position_rad", doc="observation label of the position")
     velocity: str = param("dxl.velocity_rad_s", doc="observation label of the velocity")
     target: str = param("goal", doc="observation label of the target")

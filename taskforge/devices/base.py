@@ -91,8 +91,8 @@ class Driver(abc.ABC):
 class Device(abc.ABC):
     """Base class of registered device types.
 
-    Subclasses set ``Params`` (a dataclass with at least ``transport: str`` and ``rw_cycle: float``),
-    ``packet_fields``, ``command_fields`` and ``schedule``.
+    Subclasses set ``Params`` (a subclass of :class:`DeviceParams`), ``packet_fields``,
+    ``command_fields`` and ``schedule``.
     """
 
     Params: ClassVar[type]

@@ -31,17 +31,25 @@ class MoveToParams:
     device: str = param(doc="device to move")
     position_deg: float = param(ge=-360.0, le=360.0, unit="deg", doc="where to go")
     field: str = param("position_rad", doc="position field (radians)")
+    velocity_field: str = param("velocity_rad_s", doc="velocity field (rad/s)")
     command: str = param("goal_current_ma", doc="command field the controller drives")
-    gain: float = param(161.0, gt=0.0, doc="P gain, command units per radian")
+    gain: float = param(2000.0, gt=0.0, doc="P gain, command units per radian")
+    damping: float = param(150.0, ge=0.0, doc="D gain on velocity, command units per rad/s")
     max_command: float = param(100.0, gt=0.0, doc="|command| limit of the controller")
     tolerance_rad: float = param(0.017, gt=0.0, unit="rad")
+    velocity_tolerance: float = param(0.05, gt=0.0, unit="rad/s", doc="and slower than this")
     timeout_s: float = param(5.0, gt=0.0, le=600.0, unit="s")
     on_timeout: Literal["warn", "fail"] = param("warn", doc="warn and go on, or fail the run")
 
 
 @register("reset", "move_to")
 class MoveTo(ResetStep):
-    """P-controller move to a position, until within tolerance or the timeout."""
+    """PD-controller move to a position, until within tolerance and at rest, or the timeout.
+
+    The study used a P controller (161 mA/rad) that stopped as soon as the position was within
+    tolerance, while still moving; the horn then coasts past. Requiring rest, and a gain stiff
+    enough to beat gearbox stiction inside the tolerance (about 27 mA for the MX-64 model:
+    0.017 rad x 2000 mA/rad = 34 mA), makes the start position really the requested one."""
 
     Params = MoveToParams
 
@@ -49,6 +57,7 @@ class MoveTo(ResetStep):
         super().__init__(params, ctx, path=path)
         self._dev, self._idx = ctx.field(params.device, params.field, f"{path}.field",
                                          f"{path}.device")
+        _, self._vel = ctx.field(params.device, params.velocity_field, f"{path}.velocity_field")
         self._cmd = _command_index(ctx, params.device, params.command, path)
         dev = ctx.devices[params.device]
         self._hold = list(dev.hold_command())
@@ -58,18 +67,20 @@ class MoveTo(ResetStep):
     def run(self, ctx: ResetContext) -> None:
         p, rt = self.params, ctx.runtime
         t_end = rt.now() + p.timeout_s
-        err = math.inf
+        err = vel = math.inf
         while rt.now() < t_end:
-            err = self.goal - rt.buffer(self._dev).latest()[self._idx]
-            if abs(err) < p.tolerance_rad:
+            packet = rt.buffer(self._dev).latest()
+            err, vel = self.goal - packet[self._idx], packet[self._vel]
+            if abs(err) < p.tolerance_rad and abs(vel) < p.velocity_tolerance:
                 break
-            u = max(-p.max_command, min(p.max_command, p.gain * err))
+            u = p.gain * err - p.damping * vel
+            u = max(-p.max_command, min(p.max_command, u))
             cmd = list(self._hold)
             cmd[self._cmd] = u
             rt.send(self._dev, tuple(cmd))
             rt.advance(self._rw)
         rt.send(self._dev, tuple(self._hold))
-        if abs(err) >= p.tolerance_rad:
+        if abs(err) >= p.tolerance_rad or abs(vel) >= p.velocity_tolerance:
             msg = (f"move_to {p.device} {p.position_deg:g} deg: still {math.degrees(err):.1f} "
                    f"deg away after {p.timeout_s:g} s")
             if p.on_timeout == "fail":

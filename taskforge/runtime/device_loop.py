@@ -123,7 +123,7 @@ class _Loop:
         self.stale_commands = 0
         self.late_cycles = 0
 
-    def on_sigterm(self, signum, frame) -> None:  # noqa: ARG002
+    def on_sigterm(self, signum, frame) -> None:
         self.terminate = True
 
     # -- lifecycle --------------------------------------------------------------------------
@@ -262,8 +262,9 @@ class _Loop:
                 ch.set_gauge("lead", lead)
 
     def _wait(self, deadline: float, period: float, epoch: int) -> str | None:
-        """Sleep until ``deadline``; wake at least every half period to check the stop flag, the
-        parent and the schedule epoch. Returns an exit reason, "rephase", or None at the deadline."""
+        """Sleep until ``deadline``, waking at least every half period to check the stop flag,
+        the parent and the schedule epoch. Returns an exit reason, "rephase", or None at the
+        deadline."""
         spin = self.opts.spin
         check = max(0.5 * period, 0.001)
         while True:

@@ -28,6 +28,7 @@ the attaching process exits.
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import os
 import secrets
@@ -68,7 +69,7 @@ DRIVER_STAT_KEYS: tuple[str, ...] = (
 #: Counters maintained by the device loop itself.
 LOOP_COUNTER_KEYS: tuple[str, ...] = ("cycles", "safe_commands", "stale_commands", "late_cycles")
 COUNTER_KEYS: tuple[str, ...] = DRIVER_STAT_KEYS + LOOP_COUNTER_KEYS
-#: Float gauges written by the device loop: the phase lead in use (s) and the time of the last cycle.
+#: Float gauges written by the device loop: the phase lead in use and the last cycle's time (s).
 GAUGE_KEYS: tuple[str, ...] = ("lead", "last_cycle")
 
 MESSAGE_BYTES = 480
@@ -111,6 +112,7 @@ _COUNTER_INDEX = {k: _H_COUNTERS + i for i, k in enumerate(COUNTER_KEYS)}
 _GAUGE_INDEX = {k: _F_GAUGES + i for i, k in enumerate(GAUGE_KEYS)}
 
 _RETRIES = 1000
+_SMALL_WINDOW = 64  # windows up to this size are read row by row (faster than numpy fancy indexing)
 
 
 def _offsets(layout: ChannelLayout) -> dict[str, tuple[int, int]]:
@@ -167,6 +169,7 @@ class SharedChannel:
         self._h = self._mv_header.cast("q")
         self._f = self._mv_floats.cast("d")
         self._seq = self._mv_seq.cast("q")
+        self._flat = self._mv_rows.cast("d")  # the ring rows, flat
         # numpy views for row and vector copies
         self._rows = np.ndarray((layout.capacity, self._width), np.float64, self._mv_rows)
         self._cmd = np.ndarray((layout.n_command,), np.float64, self._mv_floats, offset=8 * _F_CMD)
@@ -227,7 +230,7 @@ class SharedChannel:
             return
         self._closed = True
         self._rows = self._cmd = self._seq_np = None
-        for mv in (self._h, self._f, self._seq):
+        for mv in (self._h, self._f, self._seq, self._flat):
             mv.release()
         for mv in (
             self._mv_header,
@@ -246,10 +249,8 @@ class SharedChannel:
 
     def unlink(self) -> None:
         """Remove the segment name (the owner does it on close; an orphaned loop may do it)."""
-        try:
+        with contextlib.suppress(FileNotFoundError):
             self._shm.unlink()
-        except FileNotFoundError:
-            pass
 
     def __repr__(self) -> str:
         role = "owner" if self.owner else "attached"
@@ -293,11 +294,19 @@ class SharedChannel:
         """Up to ``n`` newest complete rows, newest first, consecutive packets."""
         cap = self.capacity
         attempts = 4
-        for attempt in range(attempts):
+        best: list[tuple] = []
+        for _ in range(attempts):
             c = self._h[_H_COUNT]
             m = min(int(n), c, cap)
             if m <= 0:
                 return []
+            if m <= _SMALL_WINDOW:
+                out = self._window_rows(c, m)
+                if len(out) == m:
+                    return out
+                if len(out) > len(best):
+                    best = out
+                continue
             w = np.arange(c - 1, c - 1 - m, -1, dtype=np.int64)
             slots = w % cap
             expect = 2 * w + 2
@@ -307,12 +316,29 @@ class SharedChannel:
             ok = (before == expect) & (after == expect)
             if ok.all():
                 return [tuple(r) for r in data.tolist()]
-            if attempt == attempts - 1:
-                # The writer keeps overwriting the oldest rows while we copy (a window of the
-                # whole ring): return the newest consecutive rows that were read intact.
-                bad = int(np.argmin(ok))
-                return [tuple(r) for r in data[:bad].tolist()]
-        return []  # pragma: no cover
+            bad = int(np.argmin(ok))
+            if bad > len(best):
+                best = [tuple(r) for r in data[:bad].tolist()]
+        # The writer kept overwriting the oldest rows while we copied (a window of the whole
+        # ring): the newest consecutive rows that were read intact.
+        return best
+
+    def _window_rows(self, c: int, m: int) -> list[tuple]:
+        """Rows c-1 .. c-m checked one by one; stops at the first row overwritten meanwhile (only
+        the oldest rows can be: the result stays consecutive). [] when even the newest was."""
+        seq, flat, cap, width = self._seq, self._flat, self.capacity, self._width
+        out = []
+        for w in range(c - 1, c - 1 - m, -1):
+            s = w % cap
+            expect = 2 * w + 2
+            if seq[s] != expect:
+                break
+            a = s * width
+            r = tuple(flat[a : a + width])
+            if seq[s] != expect:
+                break
+            out.append(r)
+        return out
 
     # -- command slot (writer: environment) -------------------------------------------------
     def write_command(self, values: Iterable[float], t: float) -> None:
@@ -359,7 +385,7 @@ class SharedChannel:
 
     @property
     def epoch(self) -> int:
-        """Schedules published so far (cheap: read it every cycle, re-read the schedule on change)."""
+        """Schedules published so far (cheap to poll; re-read :meth:`schedule` on a change)."""
         return self._h[_H_SCHED_SEQ] // 2
 
     def schedule(self) -> tuple[float, float, int]:

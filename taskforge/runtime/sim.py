@@ -42,7 +42,7 @@ class SimRuntime(Runtime):
         self._t = 0.0
         self._started = False
         # Substeps per action cycle, per device (composition checked the multiple).
-        self._subs = [max(1, int(round(self.action_cycle / d.rw_cycle))) for d in self.devices]
+        self._subs = [max(1, round(self.action_cycle / d.rw_cycle)) for d in self.devices]
         self._timing = CycleTiming(self.action_cycle, 0.0, 0)
 
     def start(self) -> None:
@@ -79,7 +79,7 @@ class SimRuntime(Runtime):
     def advance(self, duration: float) -> None:
         """Advance by ``duration`` rounded to whole read-write cycles of each device."""
         for i, dev in enumerate(self.devices):
-            self._run(i, int(round(duration / dev.rw_cycle)), dev.rw_cycle)
+            self._run(i, round(duration / dev.rw_cycle), dev.rw_cycle)
         self._t += duration
 
     def _run(self, i: int, n: int, rw: float) -> None:

@@ -139,13 +139,13 @@ class WallRuntime(Runtime):
         try:
             now = monotonic()
             layouts = []
-            for d, period in zip(self._devices, self._periods):
+            for d, period in zip(self._devices, self._periods, strict=True):
                 layout = ChannelLayout(len(d.packet_fields), len(d.command_fields), self._capacity)
                 ch = SharedChannel.create(layout.n_fields, layout.n_command, layout.capacity)
                 self._res.channels.append(ch)
                 ch.set_schedule(now, period)
                 layouts.append(layout)
-            for d, ch, layout in zip(self._devices, self._res.channels, layouts):
+            for d, ch, layout in zip(self._devices, self._res.channels, layouts, strict=True):
                 p = ctx.Process(
                     target=device_process_main,
                     args=(d, ch.name, layout, os.getpid(), self._options),
@@ -210,7 +210,7 @@ class WallRuntime(Runtime):
         self._t0 = t0
         self._k = 1
         self._last_obs = t0
-        for ch, period in zip(self._res.channels, self._periods):
+        for ch, period in zip(self._res.channels, self._periods, strict=True):
             ch.set_schedule(t0, period)
 
     def wait_cycle(self) -> CycleTiming:
@@ -284,7 +284,7 @@ class WallRuntime(Runtime):
 
     def _read_telemetry(self) -> dict:
         out = {}
-        for d, ch in zip(self._devices, self._res.channels):
+        for d, ch in zip(self._devices, self._res.channels, strict=True):
             counters: dict = ch.counters()
             counters["lead"] = ch.gauges()["lead"]
             out[d.name] = counters

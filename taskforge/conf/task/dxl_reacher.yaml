@@ -40,5 +40,5 @@ terminations:
 reset:
   - {type: wait_cool, device: dxl, below_c: 50}
   # the true centre of [-150, 0] (the reference code's floor division put it elsewhere)
-  - {type: move_to, device: dxl, position_deg: -75, gain: 161, max_command: 100,
+  - {type: move_to, device: dxl, position_deg: -75, gain: 2000, damping: 150, max_command: 100,
      tolerance_rad: 0.017, timeout_s: 5}

@@ -40,5 +40,5 @@ terminations:
   - {type: device_limit, device: dxl, field: temperature_c, above: 60}
 reset:
   - {type: wait_cool, device: dxl, below_c: 50}
-  - {type: move_to, device: dxl, position_deg: 0, gain: 161, max_command: 50,
+  - {type: move_to, device: dxl, position_deg: 0, gain: 2000, damping: 150, max_command: 50,
      tolerance_rad: 0.017, timeout_s: 5}

@@ -4,21 +4,24 @@ A brushed DC motor behind a 200:1 gearbox, seen from the output shaft (all torqu
 inertias and constants below are output-side quantities):
 
 * **Current loop.** The servo's current loop tracks the goal current (clamped to the hardware
-  current limit) instantly; the motor's electrical time constant (well under 1 ms for a coreless
-  motor) is far below the 10 ms read-write cycle. The loop cannot apply more than the supply
+  current limit) instantly; the motor's electrical time constant (well under 1 ms for a small
+  coreless motor; ROBOTIS lists a Maxon motor, assumed ironless) is far below the 10 ms
+  read-write cycle. The loop cannot apply more than the supply
   allows at the present back-EMF: the current is limited to ``(V - Ke w) / R`` when driving
   CCW and ``(-V - Ke w) / R`` when driving CW, so the speed saturates near the no-load speed and
   the stall current at 12 V is ``V / R`` = 4.1 A.
 * **Mechanics.** ``J dw/dt = Kt i - b w - Tc sgn(w)``, with Coulomb friction ``Tc`` while moving
   and a stiction band at rest: the shaft stays at exactly ``w = 0`` while the motor torque is at
-  most the static (breakaway) friction ``Ts >= Tc``. There is no external load (the study's
-  DXL tasks move a bare horn in a horizontal plane).
-* **Thermal.** One lumped node (the temperature the servo reports): losses ``P`` heat it toward
-  ``ambient + Rth P`` with a first-order time constant. ``P`` is the copper and driver loss
-  ``R i^2`` plus the mechanical friction loss ``(Tc + b |w|) |w|`` (gear and bearing friction is
-  dissipated inside the case). Not included: the controller's stand-by consumption (fold it into
-  ``ambient_c`` if wanted), iron losses (negligible for a coreless motor) and the copper
-  resistance's temperature coefficient.
+  most the static (breakaway) friction ``Ts >= Tc``. The shaft carries only the horn: no external
+  load and no gravity torque.
+* **Thermal.** One lumped node (the temperature the servo reports): the loss power ``P`` heats it
+  toward ``ambient + Rth P`` with a first-order time constant. ``P`` is the energy dissipated
+  inside the case during the step (integrated exactly along the trajectory, divided by ``dt``):
+  copper and driver loss ``R i^2``; gear-efficiency loss ``(Ke - Kt) |i w|`` (the part of the
+  converted power that never reaches the shaft, since ``Kt < Ke``); friction loss
+  ``(Tc + b |w|) |w|``. Not included: the controller's stand-by consumption (fold it into
+  ``ambient_c`` if wanted), iron losses (negligible for a coreless motor), the copper resistance's
+  temperature coefficient, and any effect of temperature on the dynamics.
 
 Integration: between events the equations are linear with constant coefficients, so each piece is
 integrated exactly (one ``exp``); the events (the shaft reaching zero speed, where friction flips
@@ -48,7 +51,7 @@ _exp = math.exp
 _log = math.log
 _expm1 = math.expm1
 
-# e-Manual figures at the 12 V operating point (the study's supply voltage).
+# e-Manual figures at its 12 V operating point.
 _SUPPLY_V = 12.0
 _STALL_TORQUE_NM = 6.0
 _STALL_CURRENT_A = 4.1
@@ -100,8 +103,8 @@ class MX64Params:
     inertia_kg_m2: float = 0.012
     """Rotor + gear train reflected through 200:1 (N^2 J_rotor dominates) plus the horn (an
     aluminium horn, ~5e-7 kg m^2, negligible). 0.012 kg m^2 is BAM's identified MX-64 armature
-    (0.0110-0.0123 kg m^2 over its models); it implies a rotor of ~3 g cm^2, plausible for the
-    servo's coreless motor. Estimate (identification, not a datasheet figure)."""
+    (0.0110-0.0123 kg m^2 over its models); it implies a rotor of ~3 g cm^2, plausible for a
+    ~20 mm coreless motor. Estimate (identification, not a datasheet figure)."""
 
     viscous_friction_nm_s_per_rad: float = (
         _TORQUE_CONSTANT * _NO_LOAD_CURRENT_A - _COULOMB_NM
@@ -129,7 +132,7 @@ class MX64Params:
     coreless motor alone is ~30-40 K/W winding-to-air; inside the servo some heat spreads into
     the gear train and case. With 25 K/W, the continuous load ROBOTIS recommends (about 1/5 of
     the stall torque: 0.82 A, 2 W) settles near 75 C at 25 C ambient, just under the default
-    80 C temperature limit, which matches that recommendation."""
+    80 C temperature limit, consistent with that recommendation."""
 
     thermal_time_constant_s: float = 600.0
     """First-order time constant: 10 minutes. Estimate: heat capacity ~24 J/K (motor and gears
@@ -210,6 +213,8 @@ class MX64Model:
             r,
             b,
             b + kt * ke / r,  # damping in the voltage-limited regime
+            ke / r,  # current lost per rad/s of back-EMF in the voltage-limited regime
+            ke - kt if ke > kt else 0.0,  # gear-efficiency loss per unit of current x speed
             p.coulomb_friction_nm,
             p.static_friction_nm,
             1.0 / p.inertia_kg_m2,
@@ -239,7 +244,7 @@ class MX64Model:
             if dt == 0.0:
                 return
             raise ValueError(f"dt must be >= 0, got {dt!r}")
-        kt, ke, r, b, bv, tc, ts, jinv, ilim, rth, itau, amb, istall = self._c
+        kt, ke, r, b, bv, g, gl, tc, ts, jinv, ilim, rth, itau, amb, istall = self._c
         v = self.voltage_v
         if self.torque_enabled:
             ig = goal_current_ma * 0.001
@@ -268,18 +273,13 @@ class MX64Model:
             wsw = 0.0
             volt = False
             iv = 0.0
-        g = ke / r
         av = kt * iv
         ati = kt * ig
         heat = 0.0  # energy dissipated in the servo over the step (J)
 
-        for _ in range(8):
+        for _ in range(8):  # pieces; at most 4 occur (zero-speed and regime events)
             if w == 0.0:
                 # At rest: stuck while the motor torque is within the static friction.
-                if ig > 0.0:
-                    volt = wsw < 0.0
-                elif ig < 0.0:
-                    volt = wsw > 0.0
                 tm = av if volt else ati
                 if -ts <= tm <= ts:
                     i0 = iv if volt else ig
@@ -303,37 +303,52 @@ class MX64Model:
             # Events inside the piece: zero speed (friction flips or the shaft sticks) and the
             # regime switch speed; the trajectory is monotone, so the nearer level comes first.
             level = None
+            stop = False
             if s * wend < 0.0:
                 level = 0.0
-            if (
-                ig != 0.0
-                and (w - wsw) * (wend - wsw) < 0.0
-                and (level is None or abs(wsw - w) < abs(w))
-            ):
-                level = wsw
+                stop = True
+            if ig != 0.0:
+                # Regime switch: the piece ends on the other regime's side of wsw (it starts on
+                # its own side or on wsw itself, e.g. after a flip or from rest at wsw = 0).
+                past = wend - wsw if ig > 0.0 else wsw - wend
+                if (past < 0.0 if volt else past > 0.0) and (
+                    level is None or abs(wsw - w) < abs(w)
+                ):
+                    level = wsw
+                    stop = False
+            if level is not None:
+                ratio = (level - wss) / d  # exp(-k u) at the event, in (0, 1)
+                if ratio > 0.0:
+                    e = ratio
+                    u = -_log(ratio) / k
+                    if u > t:
+                        u = t
+                else:  # rounding: the level is at (or past) the piece's end
+                    level = None
             if level is None:
                 u = t
-            else:
-                e = (level - wss) / d
-                u = -_log(e) / k
-                if u > t:
-                    u = t
             # Integrals over the piece: of w (displacement) and of w^2 (losses).
             i1 = (1.0 - e) / k
             dx = wss * u + d * i1
             w2 = wss * wss * u + 2.0 * wss * d * i1 + d * d * (1.0 - e * e) * 0.5 / k
-            if volt:
+            if volt:  # i = iv - g w
                 cu = iv * iv * u - 2.0 * iv * g * dx + g * g * w2
+                pw = iv * dx - g * w2
             else:
                 cu = ig * ig * u
-            heat += r * cu + s * tc * dx + b * w2
+                pw = ig * dx
+            heat += r * cu + s * tc * dx + b * w2 + gl * (pw if pw > 0.0 else -pw)
             x += dx
             if level is None:
                 w = wend
                 break
             t -= u
-            if level == 0.0:
+            if stop:
                 w = 0.0
+                if ig > 0.0:
+                    volt = wsw < 0.0
+                elif ig < 0.0:
+                    volt = wsw > 0.0
             else:
                 w = wsw
                 volt = not volt

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import random
 
@@ -19,7 +20,7 @@ KP_MA_PER_RAD = 161.1444  # the study's reset gain
 
 
 def run(model: MX64Model, current_ma: float, seconds: float, dt: float = 0.01) -> None:
-    for _ in range(int(round(seconds / dt))):
+    for _ in range(round(seconds / dt)):
         model.step(current_ma, dt)
 
 
@@ -43,7 +44,7 @@ def brute_force(goal_ma: float, w: float, seconds: float, h: float = 1e-5) -> tu
     b, tc, ts = P.viscous_friction_nm_s_per_rad, P.coulomb_friction_nm, P.static_friction_nm
     ig = max(-P.current_limit_ma, min(P.current_limit_ma, goal_ma)) * 1e-3
     x = 0.0
-    for _ in range(int(round(seconds / h))):
+    for _ in range(round(seconds / h)):
         if ig > 0:
             i = min(ig, (v - ke * w) / r)
         elif ig < 0:
@@ -78,6 +79,9 @@ def brute_force(goal_ma: float, w: float, seconds: float, h: float = 1e-5) -> tu
         pytest.param(35.0, -2.0, 0.8, id="stop-then-reverse"),
         pytest.param(100.0, 0.0, 1.0, id="breakaway-100mA"),
         pytest.param(-60.0, 1.5, 0.7, id="reverse-60mA"),
+        # 4100 mA = V / R: the regime switch speed is exactly 0
+        pytest.param(4100.0, 0.0, 0.1, id="stall-current-from-rest"),
+        pytest.param(4100.0, -2.3, 0.04, id="stall-current-through-zero"),
     ],
 )
 def test_matches_brute_force_integration(goal_ma: float, w0: float, seconds: float) -> None:
@@ -112,7 +116,7 @@ def test_constant_current_accelerates_and_saturates(goal_ma: float) -> None:
         model.step(goal_ma, 0.01)
         speeds.append(model.velocity_rad_s * sign)
     assert speeds[0] > 0.0
-    assert all(b >= a - 1e-12 for a, b in zip(speeds, speeds[1:], strict=False))  # monotone
+    assert all(b >= a - 1e-12 for a, b in itertools.pairwise(speeds))  # monotone
     assert model.position_rad * sign > 0.0
     assert max(speeds) <= W_NL * (1.0 + 1e-9)
     assert speeds[-1] == pytest.approx(speeds[-50], rel=1e-3)  # settled
@@ -220,13 +224,19 @@ def test_current_clamped_at_the_limit(goal_ma: float) -> None:
     # At a higher supply voltage the hardware limit, not the supply, binds at stall.
     high_v = MX64Model()
     high_v.voltage_v = 14.8
-    high_v.step(goal_ma, 1e-4)
-    assert high_v.current_ma == pytest.approx(sign * limit, rel=1e-3)
-    # At 12 V the supply binds first: the stall current is V / R = 4.1 A (e-Manual).
+    high_v.step(goal_ma, 1e-6)
+    assert high_v.current_ma == sign * limit
+    # At 12 V the supply binds first: the stall current is V / R = 4.1 A (e-Manual) ...
     at_12v = MX64Model()
-    at_12v.step(goal_ma, 1e-4)
-    assert at_12v.current_ma == pytest.approx(sign * 4100.0, rel=2e-3)
-    assert at_12v.load == pytest.approx(sign * 1.0, rel=2e-3)  # the stall torque
+    at_12v.step(goal_ma, 1e-6)
+    assert at_12v.current_ma == pytest.approx(sign * 4100.0, rel=1e-3)
+    assert at_12v.load == pytest.approx(sign * 1.0, rel=1e-3)  # the stall torque
+    # ... and, once moving, the back-EMF: i = (V - Ke w) / R.
+    at_12v.step(goal_ma, 0.02)
+    w = at_12v.velocity_rad_s
+    expected = (sign * P.supply_voltage_v - P.back_emf_v_s_per_rad * w) / P.winding_resistance_ohm
+    assert at_12v.current_ma == pytest.approx(1000.0 * expected)
+    assert abs(at_12v.current_ma) < 4100.0
 
 
 def test_temperature_rises_under_large_current_and_cools_toward_ambient() -> None:
@@ -234,31 +244,56 @@ def test_temperature_rises_under_large_current_and_cools_toward_ambient() -> Non
     assert model.temperature_c == P.ambient_c
     # Reversing the full current every cycle keeps the current large (the shaft never
     # reaches the speed where back-EMF would cut it).
-    losses = []
+    temps = []
     for k in range(3000):  # 30 s
         model.step(4603.5 if k % 2 else -4603.5, 0.01)
-        i = model.current_ma * 1e-3
-        w = abs(model.velocity_rad_s)
-        losses.append(
-            P.winding_resistance_ohm * i * i
-            + (P.coulomb_friction_nm + P.viscous_friction_nm_s_per_rad * w) * w
-        )
-    mean_loss = sum(losses) / len(losses)
-    assert mean_loss > 10.0  # watts: this really is a large current
-    rise = model.temperature_c - P.ambient_c
-    tau = P.thermal_time_constant_s
-    expected = P.thermal_resistance_c_per_w * mean_loss * (1.0 - math.exp(-30.0 / tau))
-    assert rise == pytest.approx(expected, rel=0.02)
-    assert rise > 10.0
+        temps.append(model.temperature_c)
+        assert abs(model.current_ma) > 1000.0
+    assert all(b > a for a, b in itertools.pairwise(temps))
+    # Tens of watts of copper loss: tens of degrees in 30 s (reaches the 60 C safety limit).
+    assert 20.0 < model.temperature_c - P.ambient_c < 80.0
     hot = model.temperature_c
     # Cooling at rest with zero current: first order toward ambient.
     model.velocity_rad_s = 0.0
+    tau = P.thermal_time_constant_s
     run(model, 0.0, tau, dt=0.05)
     assert model.temperature_c == pytest.approx(
         P.ambient_c + (hot - P.ambient_c) * math.exp(-1.0), abs=1e-6
     )
     run(model, 0.0, 10 * tau, dt=0.05)
     assert P.ambient_c < model.temperature_c < P.ambient_c + 0.01
+
+
+@pytest.mark.parametrize(
+    ("goal_ma", "seconds"),
+    [
+        pytest.param(2000.0, 1.0, id="2A-to-voltage-limit"),
+        pytest.param(-300.0, 2.0, id="300mA-cw"),
+        pytest.param(1.5 * BREAKAWAY_MA, 3.0, id="just-above-breakaway"),
+    ],
+)
+def test_heat_equals_electrical_energy_minus_kinetic_energy(goal_ma: float, seconds: float) -> None:
+    """Energy balance while motoring from rest: what the supply delivers, V_motor i =
+    (R i + Ke w) i, ends up as heat or kinetic energy. The reference is a fine quadrature of
+    the model's own current and speed; the heat is read back from the temperature."""
+    model = MX64Model()
+    run(model, goal_ma, seconds, dt=0.01)
+    fine = MX64Model()
+    h = 1e-4
+    supplied = 0.0
+    for _ in range(round(seconds / h)):
+        i0, w0 = fine.current_ma * 1e-3, fine.velocity_rad_s
+        fine.step(goal_ma, h)
+        i1, w1 = fine.current_ma * 1e-3, fine.velocity_rad_s
+        p0 = (P.winding_resistance_ohm * i0 + P.back_emf_v_s_per_rad * w0) * i0
+        p1 = (P.winding_resistance_ohm * i1 + P.back_emf_v_s_per_rad * w1) * i1
+        supplied += 0.5 * (p0 + p1) * h
+    heat = supplied - 0.5 * P.inertia_kg_m2 * model.velocity_rad_s**2
+    # Short run (t << tau): the rise is heat / heat capacity, heat capacity = tau / Rth.
+    rise = model.temperature_c - P.ambient_c
+    capacity = P.thermal_time_constant_s / P.thermal_resistance_c_per_w
+    assert heat > 0.0
+    assert rise * capacity == pytest.approx(heat, rel=1e-2)
 
 
 def test_small_currents_barely_heat() -> None:
@@ -272,8 +307,17 @@ def test_start_temperature_override() -> None:
     assert MX64Model(temperature_c=55.0).temperature_c == 55.0
 
 
-def _random_goals(seed: int, n: int, amplitude: float) -> list[float]:
+EDGE_GOALS_MA = [100.0, -100.0, BREAKAWAY_MA, -BREAKAWAY_MA, 4100.0, -4100.0, 4603.5, 0.0, 1e5]
+
+
+def _random_goals(seed: int, n: int, amplitude: float | None) -> list[float]:
+    """Uniform in +-amplitude; None: a mix of edge values (thresholds, limits) and 1 mA..5 A."""
     rng = random.Random(seed)
+    if amplitude is None:
+        return [
+            rng.choice(EDGE_GOALS_MA) if rng.random() < 0.5 else rng.uniform(-5000.0, 5000.0)
+            for _ in range(n)
+        ]
     return [rng.uniform(-amplitude, amplitude) for _ in range(n)]
 
 
@@ -286,9 +330,13 @@ def _random_goals(seed: int, n: int, amplitude: float) -> list[float]:
         pytest.param(100.0, 0.05, 50, id="100mA-50x1ms-vs-50ms"),
         pytest.param(4603.5, 0.05, 50, id="limit-50x1ms-vs-50ms"),
         pytest.param(30.0, 0.04, 4, id="stiction-4x10ms-vs-40ms"),
+        pytest.param(None, 0.01, 10, id="edge-currents-10x1ms-vs-10ms"),
+        pytest.param(None, 0.05, 7, id="edge-currents-7-vs-1x50ms"),
     ],
 )
-def test_results_independent_of_dt_split(amplitude: float, coarse_dt: float, splits: int) -> None:
+def test_results_independent_of_dt_split(
+    amplitude: float | None, coarse_dt: float, splits: int
+) -> None:
     coarse = MX64Model(position_rad=-1.0)
     fine = MX64Model(position_rad=-1.0)
     for goal in _random_goals(7, 200, amplitude):
