@@ -3,7 +3,7 @@
 Measures env steps per second of ``gymnasium.make("taskforge/DXL-Reacher-v0")`` (the composed
 task on the simulated clock), and of a minimal hand-written gymnasium env that calls the same
 simulator (``DxlSim``: the MX-64AT model read back with the wire's quantization) and computes the
-same observation, reward, time limit and reset (the same P-controller move to the centre). The
+same observation, reward, time limit and reset (the same PD-controller move to the centre). The
 ratio of time per step isolates what the composition costs (registry-built terms, action map,
 safety filter, info telemetry).
 
@@ -40,11 +40,12 @@ class HandWrittenReacher(gym.Env):
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
-        for _ in range(500):  # P-controller to the centre, 10 ms cycles, at most 5 s
-            err = self.center - self.fields[0]
-            if abs(err) < 0.017:
+        for _ in range(500):  # PD-controller to the centre, 10 ms cycles, at most 5 s
+            err, vel = self.center - self.fields[0], self.fields[1]
+            if abs(err) < 0.017 and abs(vel) < 0.05:
                 break
-            self.fields = self.sim.step((max(-100.0, min(100.0, 161.0 * err)),), 0.01)
+            u = 2000.0 * err - 150.0 * vel
+            self.fields = self.sim.step((max(-100.0, min(100.0, u)),), 0.01)
         self.target = float(self.np_random.uniform(self.lo, self.hi))
         for _ in range(4):
             self.fields = self.sim.step((0.0,), 0.01)

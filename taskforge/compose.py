@@ -28,7 +28,7 @@ from typing import Any
 from taskforge import conditions
 from taskforge.devices.base import Device
 from taskforge.errors import ConfigError, UnknownNameError
-from taskforge.params import build_params, param
+from taskforge.params import build_params, convert, join, param
 from taskforge.parts import (
     BuildContext,
     ObservationTerm,
@@ -134,7 +134,7 @@ def gym_id(name: str) -> str:
 
 def compose_task(cfg: Any, path: str = "task") -> Task:
     """Validate task config ``cfg`` (a mapping; DictConfig accepted) and build its parts."""
-    data = _plain(cfg)
+    data = _plain(cfg, path)
     if not isinstance(data, Mapping):
         raise ConfigError(path, "a task mapping", data)
     for key in data:
@@ -145,7 +145,8 @@ def compose_task(cfg: Any, path: str = "task") -> Task:
             raise ConfigError(f"{path}.{key}", "a value", hint="missing")
     name = data["name"]
     if not isinstance(name, str) or not name.replace("-", "_").isidentifier():
-        raise ConfigError(f"{path}.name", "a name of letters, digits, '-' and '_'", name)
+        raise ConfigError(f"{path}.name",
+                          "a name of letters, digits, '-' and '_' that starts with a letter", name)
     timing = _timing(data["timing"], f"{path}.timing")
     devices = _devices(data["devices"], timing, f"{path}.devices")
     index = {n: i for i, n in enumerate(devices)}
@@ -156,6 +157,7 @@ def compose_task(cfg: Any, path: str = "task") -> Task:
                                f"{path}.observations")
     if not observations:
         raise ConfigError(f"{path}.observations", "at least one observation term", [])
+    _check_labels(observations, f"{path}.observations")
     rewards = _rewards(data.get("rewards"), ctx, f"{path}.rewards")
     terminations = _build_list(data.get("terminations"), "termination", ctx,
                                f"{path}.terminations")
@@ -202,6 +204,10 @@ def _devices(data: Any, timing: Timing, path: str) -> dict[str, Device]:
         cls, params = _typed(spec, "device", sub)
         dev = cls(params, name=str(name))
         _check_rw_cycle(dev, timing, f"{sub}.rw_cycle")
+        if params.command_timeout <= timing.action_cycle:
+            raise ConfigError(f"{sub}.command_timeout",
+                              f"a timeout longer than the action cycle ({timing.action_cycle} s)",
+                              params.command_timeout)
         dev.validate(sub)
         out[str(name)] = dev
     return out
@@ -234,11 +240,11 @@ def _actions(data: Any, devices: dict[str, Device], index: dict[str, int], path:
                 raise UnknownNameError(f"{sub}.{key}", "action key", str(key),
                                        ("device", "command", "range"))
         dev_name = spec.get("device")
-        if dev_name not in devices:
+        if not isinstance(dev_name, str) or dev_name not in devices:
             raise UnknownNameError(f"{sub}.device", "device of this task", str(dev_name), devices)
         dev = devices[dev_name]
         cmd = spec.get("command")
-        if cmd not in dev.command_names():
+        if not isinstance(cmd, str) or cmd not in dev.command_names():
             raise UnknownNameError(f"{sub}.command", f"command of {dev_name!r}", str(cmd),
                                    dev.command_names())
         low, high = _range(spec.get("range"), f"{sub}.range")
@@ -276,10 +282,7 @@ def _rewards(data: Any, ctx: BuildContext, path: str) -> list[WeightedReward]:
         if not isinstance(spec, Mapping):
             raise ConfigError(sub, "a mapping {type, weight, ...}", spec)
         rest = {k: v for k, v in spec.items() if k != "weight"}
-        weight = spec.get("weight", 1.0)
-        if not isinstance(weight, (int, float)) or isinstance(weight, bool) \
-                or not math.isfinite(weight):
-            raise ConfigError(f"{sub}.weight", "a number", weight)
+        weight = convert(float, spec.get("weight", 1.0), f"{sub}.weight")
         term = _build_part(rest, "reward", ctx, sub)
         out.append(WeightedReward(str(name), str(spec["type"]), float(weight), term))
     return out
@@ -296,6 +299,8 @@ def _reset(data: Any, ctx: BuildContext, flags: tuple[str, ...], path: str) -> l
         if not isinstance(spec, Mapping):
             raise ConfigError(sub, "a mapping {type, when, ...}", spec)
         when = spec.get("when")
+        if isinstance(when, bool):  # YAML reads a bare true/false as a boolean
+            when = "true" if when else "false"
         cond = None if when is None else conditions.parse(when, flags, f"{sub}.when")
         rest = {key: v for key, v in spec.items() if key != "when"}
         step = _build_part(rest, "reset", ctx, sub)
@@ -338,6 +343,15 @@ def _typed(spec: Any, kind: str, path: str) -> tuple[type, Any]:
     return cls, params
 
 
+def _check_labels(terms: list[ObservationTerm], path: str) -> None:
+    seen: dict[str, int] = {}
+    for k, term in enumerate(terms):
+        if term.label in seen:
+            raise ConfigError(f"{path}[{k}]", f"an observation not already in the task (it "
+                              f"repeats {path}[{seen[term.label]}])", term.label)
+        seen[term.label] = k
+
+
 def _layout(terms: list[ObservationTerm], specs: Sequence[Any]) -> list[ObsSlice]:
     out, start = [], 0
     for term, spec in zip(terms, specs):
@@ -348,15 +362,17 @@ def _layout(terms: list[ObservationTerm], specs: Sequence[Any]) -> list[ObsSlice
     return out
 
 
-def _plain(cfg: Any) -> Any:
-    try:
-        from omegaconf import DictConfig, ListConfig, OmegaConf
-    except ImportError:  # pragma: no cover
+def _plain(cfg: Any, path: str) -> Any:
+    """A plain container of ``cfg``; interpolation errors become ConfigError at their key."""
+    from omegaconf import DictConfig, ListConfig, OmegaConf
+
+    if not isinstance(cfg, (DictConfig, ListConfig)):
         return cfg
-    if isinstance(cfg, (DictConfig, ListConfig)):
-        try:
-            return OmegaConf.to_container(cfg, resolve=True)
-        except Exception as exc:  # interpolation errors carry their own key
-            raise ConfigError(getattr(exc, "full_key", "task") or "task",
-                              "a resolvable value", hint=str(exc).splitlines()[0]) from None
-    return cfg
+    try:
+        return OmegaConf.to_container(cfg, resolve=True)
+    except Exception as exc:  # interpolation errors carry their own key
+        own = cfg._get_full_key(None) or ""
+        key = str(getattr(exc, "full_key", "") or "")
+        rel = key[len(own):].lstrip(".") if own and key.startswith(own) else key
+        raise ConfigError(join(path, rel) if rel else path, "a resolvable value",
+                          hint=str(exc).splitlines()[0]) from None

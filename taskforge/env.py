@@ -81,6 +81,7 @@ class TimedEnv(gym.Env):
         if self._runtime is None:
             self._runtime = make_runtime(self.task, self.clock, seed=seed, stack=self._stack)
         self._runtime.start()
+        self._runtime.wait_fresh(-math.inf)  # every device has delivered a packet
         bufs = [self._runtime.buffer(i) for i in range(len(self._devices))]
         self._state = StepState(bufs, self.task.targets, list(self._zero), list(self._zero))
 

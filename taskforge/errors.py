@@ -15,20 +15,25 @@ class TaskforgeError(Exception):
     """Base class of every error taskforge raises on purpose."""
 
 
+NOT_GIVEN = object()
+
+
 class ConfigError(TaskforgeError):
     """A task or agent configuration is invalid.
 
     ``path`` is the dotted YAML key path (``task.rewards.distance.weight``), ``expected`` what the
-    schema wants and ``found`` what the file holds.
+    schema wants and ``found`` what the file holds (``None`` is shown as YAML's ``null``).
     """
 
-    def __init__(self, path: str, expected: str, found: object = None, *, hint: str = ""):
+    def __init__(self, path: str, expected: str, found: object = NOT_GIVEN, *, hint: str = ""):
         self.path = path
         self.expected = expected
-        self.found = found
+        self.found = None if found is NOT_GIVEN else found
         self.hint = hint
         msg = f"{path}: expected {expected}"
-        if found is not None:
+        if found is None:
+            msg += ", found null"
+        elif found is not NOT_GIVEN:
             msg += f", found {found!r}"
         if hint:
             msg += f" ({hint})"
@@ -38,14 +43,15 @@ class ConfigError(TaskforgeError):
 class UnknownNameError(ConfigError):
     """A name (part, task, field, device) that is not registered or declared."""
 
-    def __init__(self, path: str, kind: str, name: str, known: Iterable[str], *, hint: str = ""):
+    def __init__(self, path: str, kind: str, name: str, known: Iterable[str], *, hint: str = "",
+                 registered: bool = False):
         self.kind = kind
         self.name = name
         self.known = sorted(known)
         close = difflib.get_close_matches(str(name), self.known, n=1, cutoff=0.5)
         self.suggestion = close[0] if close else None
         listing = ", ".join(self.known) if self.known else "none"
-        expected = f"a registered {kind} ({listing})"
+        expected = f"a {'registered' if registered else 'known'} {kind} ({listing})"
         extra = f"did you mean {self.suggestion!r}?" if self.suggestion else ""
         if hint:
             extra = f"{extra} {hint}".strip()

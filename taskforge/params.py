@@ -105,7 +105,7 @@ def describe(tp: Any) -> str:
         if origin is tuple and args and args[-1] is not Ellipsis:
             return f"a list of {len(args)} ({', '.join(describe(a) for a in args)})"
         inner = args[0] if args else Any
-        return f"a list of {describe(inner)}"
+        return f"a list (each {describe(inner)})"
     if origin is dict:
         return f"a mapping of {describe(get_args(tp)[1])}"
     if dataclasses.is_dataclass(tp):
@@ -132,9 +132,13 @@ def convert(tp: Any, value: Any, path: str) -> Any:
         raise ConfigError(path, describe(tp), _show(value))
     if tp is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
-            if not math.isfinite(float(value)):
+            try:
+                number = float(value)
+            except OverflowError:
+                number = math.inf
+            if not math.isfinite(number):
                 raise ConfigError(path, "a finite number", _show(value))
-            return float(value)
+            return number
         raise ConfigError(path, describe(tp), _show(value))
     if tp is str:
         if isinstance(value, str):
@@ -142,7 +146,7 @@ def convert(tp: Any, value: Any, path: str) -> Any:
         raise ConfigError(path, describe(tp), _show(value))
     if origin is Literal:
         choices = get_args(tp)
-        if value in choices:
+        if any(value == c and type(value) is type(c) for c in choices):
             return value
         raise UnknownNameError(path, "choice", str(value), [str(c) for c in choices])
     if origin in (tuple, list):
@@ -175,10 +179,11 @@ def _check_range(f: dataclasses.Field, value: Any, path: str) -> None:
     meta = f.metadata
     if not meta:
         return
-    values = value if isinstance(value, (tuple, list)) else (value,)
-    for v in values:
+    seq = isinstance(value, (tuple, list))
+    for i, v in enumerate(value if seq else (value,)):
         if not isinstance(v, (int, float)) or isinstance(v, bool):
             continue
+        where = f"{path}[{i}]" if seq else path
         unit = f" {meta['unit']}" if meta.get("unit") else ""
         for key, ok, word in (
             ("ge", lambda v, b: v >= b, ">="),
@@ -188,7 +193,7 @@ def _check_range(f: dataclasses.Field, value: Any, path: str) -> None:
         ):
             bound = meta.get(key)
             if bound is not None and not ok(v, bound):
-                raise ConfigError(path, f"a value {word} {bound}{unit}", _show(value))
+                raise ConfigError(where, f"a value {word} {bound}{unit}", v)
 
 
 def _hints(cls: type) -> dict[str, Any]:

@@ -15,6 +15,7 @@ plugins or the built-ins.
 
 from __future__ import annotations
 
+import difflib
 import importlib
 import importlib.metadata as md
 from collections.abc import Callable, Iterator
@@ -106,9 +107,13 @@ class Registry:
         if entry is None:
             self._load_entry_points(name)
             entry = self._parts[kind].get(name)
+        if entry is None:  # load close matches too, so a typo of a plugin part gets a suggestion
+            for close in difflib.get_close_matches(name, self._entry_point_names(), cutoff=0.5):
+                self._load_entry_points(close)
         if entry is None:
             hint = self._failure_hint(name)
-            raise UnknownNameError(path or kind, kind, name, self._parts[kind], hint=hint)
+            raise UnknownNameError(path or kind, kind, name, self._parts[kind], hint=hint,
+                                   registered=True)
         return entry.cls
 
     def entry(self, kind: str, name: str) -> Entry:
@@ -133,6 +138,9 @@ class Registry:
         self._builtins_loaded = True
         for module in _BUILTIN_MODULES:
             importlib.import_module(module)
+
+    def _entry_point_names(self) -> list[str]:
+        return sorted({ep.name for ep in md.entry_points(group=ENTRY_POINT_GROUP)})
 
     def _load_entry_points(self, name: str | None) -> None:
         for ep in md.entry_points(group=ENTRY_POINT_GROUP):

@@ -148,6 +148,12 @@ class Device(abc.ABC):
         """The task file's limit on command field ``name``, if the device declares one."""
         return None
 
+    def field_limit(self, name: str) -> tuple[float, float]:
+        """The range field ``name`` may take under the task file's limits (default: its
+        physical bounds). Reset steps check their goals against it."""
+        spec = self.packet_fields[self.field_names().index(name)]
+        return spec.low, spec.high
+
     def filter(self, command: Command, packet: Packet | None) -> Command:
         """Enforce the task file's limits on ``command`` given the newest packet."""
         return command

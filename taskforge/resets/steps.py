@@ -63,6 +63,11 @@ class MoveTo(ResetStep):
         self._hold = list(dev.hold_command())
         self._rw = dev.rw_cycle
         self.goal = math.radians(params.position_deg)
+        lo, hi = dev.field_limit(params.field)
+        if not lo - 1e-9 <= self.goal <= hi + 1e-9:
+            raise ConfigError(f"{path}.position_deg",
+                              f"a position inside the device's limits [{math.degrees(lo):g}, "
+                              f"{math.degrees(hi):g}] deg", params.position_deg)
 
     def run(self, ctx: ResetContext) -> None:
         p, rt = self.params, ctx.runtime

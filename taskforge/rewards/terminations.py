@@ -50,6 +50,10 @@ class DeviceLimit(TerminationTerm):
         if params.above is None and params.below is None:
             raise ConfigError(f"{path}.above", "a limit: 'above' or 'below' (or both)",
                               hint="neither is set")
+        if params.above is not None and params.below is not None \
+                and not params.below < params.above:
+            raise ConfigError(f"{path}.above", f"a value above 'below' ({params.below:g})",
+                              params.above)
         self._dev, self._idx = ctx.field(params.device, params.field, f"{path}.field",
                                          f"{path}.device")
         self._above = float("inf") if params.above is None else params.above

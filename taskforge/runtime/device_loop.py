@@ -38,11 +38,11 @@ import math
 import os
 import signal
 import sys
+import threading
 import time
 import traceback
 from collections import deque
 from dataclasses import dataclass
-from statistics import median
 
 from taskforge.devices.base import Device, Driver
 from taskforge.errors import DeviceError
@@ -62,8 +62,10 @@ class LoopOptions:
 
     command_timeout: float = 1.0  #: s; an older command is replaced by the safe command
     spin: float = 0.0005  #: s of busy-wait before each polled cycle start
-    lead_margin: float = 0.0005  #: s; added to the median exchange duration to form the lead
-    lead_window: int = 32  #: exchanges in the running median
+    lead_margin: float = 0.0005  #: s; added to the exchange-duration quantile to form the lead
+    lead_window: int = 64  #: recent exchanges the quantile is taken over
+    lead_quantile: float = float(os.environ.get("TF_LEAD_Q", "0.5"))  #: 0.5 = the median
+    observer_spin: float = float(os.environ.get("TF_OBS_SPIN", "0"))
     max_lead_fraction: float = 0.9  #: the lead never exceeds this fraction of the period
 
     def __post_init__(self) -> None:
@@ -92,18 +94,21 @@ def run_device_loop(
     options: LoopOptions,
 ) -> int:
     """Run the read-write loop of ``device`` until stopped; return the process exit code."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    main_thread = threading.current_thread() is threading.main_thread()
+    if main_thread:  # signal handlers can only be set there (the loop process: always)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         channel = SharedChannel.attach(channel_name, layout)
     except Exception as exc:
         print(f"taskforge device loop: cannot attach {channel_name!r}: {exc}", file=sys.stderr)
         return EXIT_NO_CHANNEL
     loop = _Loop(device, channel, parent_pid, options)
-    previous = signal.signal(signal.SIGTERM, loop.on_sigterm)
+    previous = signal.signal(signal.SIGTERM, loop.on_sigterm) if main_thread else None
     try:
         return loop.run()
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
         channel.close()
 
 
@@ -258,7 +263,9 @@ class _Loop:
             last_j = j
             if t is not None:
                 durations.append(t - started)
-                lead = min(median(durations) + opts.lead_margin, opts.max_lead_fraction * period)
+                ranked = sorted(durations)
+                q = ranked[min(len(ranked) - 1, int(opts.lead_quantile * len(ranked)))]
+                lead = min(q + opts.lead_margin + opts.observer_spin, opts.max_lead_fraction * period)
                 ch.set_gauge("lead", lead)
 
     def _wait(self, deadline: float, period: float, epoch: int) -> str | None:

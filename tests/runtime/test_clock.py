@@ -8,6 +8,7 @@ import time
 
 import pytest
 
+from taskforge.runtime import clock
 from taskforge.runtime.clock import monotonic, sleep_until
 
 
@@ -45,12 +46,15 @@ def test_sleep_until_a_past_deadline_returns_at_once():
     assert start <= reached < start + 0.01
 
 
-def test_spin_keeps_the_wake_up_close():
-    # median over a few short sleeps: spinning the last 2 ms lands within 1 ms of the deadline
-    errors = []
-    for _ in range(10):
-        deadline = monotonic() + 0.005
-        errors.append(sleep_until(deadline, 0.002) - deadline)
-    errors.sort()
-    assert errors[0] >= 0.0
-    assert errors[len(errors) // 2] < 0.001
+def test_sleeps_until_deadline_minus_spin_then_spins(monkeypatch):
+    requested = []
+    monkeypatch.setattr(clock, "_sleep", requested.append)  # returns at once: the rest is spun
+    start = monotonic()
+    deadline = start + 0.01
+    reached = sleep_until(deadline, spin=0.004)
+    assert reached >= deadline
+    assert len(requested) == 1
+    assert 0.003 < requested[0] <= 0.006  # deadline - spin - now
+    requested.clear()
+    sleep_until(monotonic() + 0.001, spin=0.002)  # closer than the spin: no sleep at all
+    assert requested == []

@@ -104,6 +104,15 @@ class DxlMX64(Device):
         lo, hi = self.params.limits.angle_deg
         if not lo < hi:
             raise ConfigError(f"{path}.limits.angle_deg", "[low, high] with low < high", [lo, hi])
+        if self.params.status_timeout >= self.params.rw_cycle:
+            raise ConfigError(f"{path}.status_timeout",
+                              f"a timeout shorter than the read-write cycle ({self.rw_cycle} s)",
+                              self.params.status_timeout)
+
+    def field_limit(self, name: str) -> tuple[float, float]:
+        if name == "position_rad":
+            return self._lo, self._hi
+        return super().field_limit(name)
 
     def safe_command(self) -> Command:
         return (0.0,)

@@ -1,5 +1,5 @@
 # expect: expected a value >= -180\.0 deg
-# path: task.devices.dxl.limits.angle_deg
+# path: task.devices.dxl.limits.angle_deg[0]
 # DXL-Reacher (Mahmood et al., CoRL 2018): move a Dynamixel MX-64AT in current control to a
 # target angle drawn each episode. See shared/reference/tasks.md.
 # Real servo: task.devices.dxl.transport=serial:///dev/ttyUSB0

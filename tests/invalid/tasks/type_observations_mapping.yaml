@@ -30,10 +30,10 @@ actions:
 targets:
   goal: {type: uniform_angle, low_deg: -150, high_deg: 0}
 observations:
-  joint: {type: joint_position, device: dxl}
-  - {type: joint_velocity, device: dxl}
-  - {type: target, name: goal}
-  - {type: previous_action}
+  position: {type: joint_position, device: dxl}
+  velocity: {type: joint_velocity, device: dxl}
+  goal: {type: target, name: goal}
+  previous: {type: previous_action}
 rewards:
   distance: {type: abs_distance, weight: -1.0, device: dxl, target: goal}
 terminations:

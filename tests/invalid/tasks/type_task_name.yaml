@@ -1,4 +1,4 @@
-# expect: expected a name of letters, digits, '-' and '_', found 'DXL Reacher'
+# expect: expected a name of letters, digits, '-' and '_' that starts with a letter, found 'DXL Reacher'
 # path: task.name
 # DXL-Reacher (Mahmood et al., CoRL 2018): move a Dynamixel MX-64AT in current control to a
 # target angle drawn each episode. See shared/reference/tasks.md.

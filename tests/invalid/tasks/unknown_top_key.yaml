@@ -1,4 +1,4 @@
-# expect: expected a registered task key \(.*\), found 'seed'
+# expect: expected a known task key \(.*\), found 'seed'
 # path: task.seed
 # DXL-Reacher (Mahmood et al., CoRL 2018): move a Dynamixel MX-64AT in current control to a
 # target angle drawn each episode. See shared/reference/tasks.md.
