@@ -326,7 +326,9 @@ def _build_list(data: Any, kind: str, ctx: BuildContext, path: str) -> list:
 
 def _build_part(spec: Any, kind: str, ctx: BuildContext, path: str) -> Any:
     cls, params = _typed(spec, kind, path)
-    return cls(params, ctx, path=path)
+    part = cls(params, ctx, path=path)
+    part.type_name = str(spec["type"])  # the registered name, for describe()
+    return part
 
 
 def _typed(spec: Any, kind: str, path: str) -> tuple[type, Any]:

@@ -62,7 +62,8 @@ def load_config(overrides: Sequence[str] = ()):
         try:
             return compose(config_name="config", overrides=overrides)
         except (HydraException, OmegaConfBaseException) as exc:
-            raise _hydra_error(exc) from None
+            error = _hydra_error(exc)
+        raise _unknown_key(error, overrides) or error
 
 
 def _check_group_choices(overrides: list[str]) -> None:
@@ -84,6 +85,25 @@ def _hydra_error(exc: Exception) -> ConfigError:
     if m:
         key = m.group(1)
     return ConfigError(str(key), "a valid override", hint=text)
+
+
+def _unknown_key(error: ConfigError, overrides: list[str]) -> ConfigError | None:
+    """For an override of a key that does not exist: the keys that do, and the closest."""
+    from hydra import compose
+    from omegaconf import DictConfig, OmegaConf
+
+    key = error.path
+    rest = [o for o in overrides if not o.startswith(f"{key}=")]
+    try:
+        cfg = compose(config_name="config", overrides=rest)
+    except Exception:
+        return None
+    parent, _, leaf = key.rpartition(".")
+    node = OmegaConf.select(cfg, parent) if parent else cfg
+    if not isinstance(node, DictConfig) or leaf in node:
+        return None
+    keys = [str(k) for k in node if not (parent == "" and k == "hydra")]
+    return UnknownNameError(key, "key", leaf, keys, hint=f"use +{key}=... to add a new key")
 
 
 def run_params(cfg) -> RunParams:

@@ -41,10 +41,10 @@ def describe_task(task: Task) -> str:
     lines.append("terminations:")
     for term in task.terminations:
         kind = "truncates" if term.truncates else ("stops the run" if term.fatal else "ends")
-        lines.append(f"  {type(term).__name__} [{kind}] ({_params(term)})")
+        lines.append(f"  {term.type_name} [{kind}] ({_params(term)})")
     lines.append("targets:")
     for name, target in task.targets.items():
-        lines.append(f"  {name}: {type(target).__name__} ({_params(target)})")
+        lines.append(f"  {name}: {target.type_name} ({_params(target)})")
     lines.append("reset:")
     for k, e in enumerate(task.reset, 1):
         when = f" when {e.when!r}" if e.when else ""

@@ -100,6 +100,8 @@ class BuildContext:
 
 class _Part(abc.ABC):
     Params: ClassVar[type]
+    #: the name the part is registered under (set by the composer)
+    type_name: str = ""
 
     def __init__(self, params: Any, ctx: BuildContext, *, path: str):
         self.params = params

@@ -18,9 +18,10 @@ When cycles start
     ``streamed`` devices: back to back (``exchange`` blocks until the device's next packet).
     ``polled`` devices: phase-locked to the environment's step schedule. The channel's schedule
     gives ``t0`` and ``period`` (a divisor of the action cycle); cycle ``j`` starts at
-    ``t0 + j * period - lead`` where ``lead`` is the median measured exchange duration plus
-    ``lead_margin``, so a fresh packet lands just before every observation instant
-    ``t0 + k * action_cycle``. A new schedule epoch (re-phase) is picked up while waiting.
+    ``t0 + j * period - lead`` where ``lead`` is the median measured exchange duration (start of
+    the cycle to the packet's timestamp, over the last ``lead_window`` cycles) plus
+    ``lead_margin`` plus ``observer_spin``, so a fresh packet lands just before every observation
+    instant ``t0 + k * action_cycle``. A new schedule epoch (re-phase) is picked up while waiting.
 
 When it ends
     The stop flag (or SIGTERM) and the death of the environment process (``os.getppid()`` no longer
@@ -62,16 +63,22 @@ class LoopOptions:
 
     command_timeout: float = 1.0  #: s; an older command is replaced by the safe command
     spin: float = 0.0005  #: s of busy-wait before each polled cycle start
-    lead_margin: float = 0.0005  #: s; added to the exchange-duration quantile to form the lead
-    lead_window: int = 64  #: recent exchanges the quantile is taken over
-    lead_quantile: float = float(os.environ.get("TF_LEAD_Q", "0.5"))  #: 0.5 = the median
-    observer_spin: float = float(os.environ.get("TF_OBS_SPIN", "0"))
+    lead_margin: float = 0.0005  #: s; added to the measured exchange duration to form the lead
+    lead_window: int = 64  #: recent exchanges the duration is measured over
+    lead_quantile: float = 0.5  #: quantile of those durations (0.5: the median)
+    #: s the environment busy-waits before each observation. Also added to the lead, so that the
+    #: exchange is over before the environment starts spinning: on a 2-core machine a spinning
+    #: environment, the loop and a protocol server otherwise compete for the CPU exactly then
+    #: (measured: 20 % of observations got the previous packet through the DXL pty server).
+    observer_spin: float = 0.0
     max_lead_fraction: float = 0.9  #: the lead never exceeds this fraction of the period
 
     def __post_init__(self) -> None:
         if not (self.command_timeout > 0 and self.spin >= 0 and self.lead_margin >= 0):
             raise ValueError(f"invalid loop options {self}")
-        if self.lead_window < 1 or not 0 < self.max_lead_fraction < 1:
+        if self.lead_window < 1 or not 0 <= self.lead_quantile <= 1 or self.observer_spin < 0:
+            raise ValueError(f"invalid loop options {self}")
+        if not 0 < self.max_lead_fraction < 1:
             raise ValueError(f"invalid loop options {self}")
 
 
@@ -235,7 +242,7 @@ class _Loop:
     def _run_polled(self) -> str:
         ch, opts = self.ch, self.opts
         durations: deque[float] = deque(maxlen=opts.lead_window)
-        lead = opts.lead_margin
+        lead = opts.lead_margin + opts.observer_spin
         epoch = -1
         t0 = period = 0.0
         last_j: int | None = None
@@ -265,7 +272,8 @@ class _Loop:
                 durations.append(t - started)
                 ranked = sorted(durations)
                 q = ranked[min(len(ranked) - 1, int(opts.lead_quantile * len(ranked)))]
-                lead = min(q + opts.lead_margin + opts.observer_spin, opts.max_lead_fraction * period)
+                lead = q + opts.lead_margin + opts.observer_spin
+                lead = min(lead, opts.max_lead_fraction * period)
                 ch.set_gauge("lead", lead)
 
     def _wait(self, deadline: float, period: float, epoch: int) -> str | None:

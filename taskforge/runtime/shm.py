@@ -56,15 +56,20 @@ __all__ = [
 #: Prefix of every segment name (``/dev/shm/tf_<owner pid>_<random>``), so leaks are recognizable.
 NAME_PREFIX = "tf_"
 
-#: Keys of :attr:`Driver.stats` mirrored into the status area (other keys are not mirrored).
+#: Keys of :attr:`Driver.stats` mirrored into the status area (other keys are not mirrored: the
+#: layout is fixed). The union of what the drivers count; a driver uses the names that apply.
 DRIVER_STAT_KEYS: tuple[str, ...] = (
+    "ok",
     "packets",
     "timeouts",
     "checksum_errors",
+    "bad_replies",
     "protocol_errors",
+    "discarded_bytes",
     "resyncs",
     "retries",
     "reconnects",
+    "consecutive_failures",
 )
 #: Counters maintained by the device loop itself.
 LOOP_COUNTER_KEYS: tuple[str, ...] = ("cycles", "safe_commands", "stale_commands", "late_cycles")

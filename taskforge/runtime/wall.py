@@ -106,7 +106,10 @@ class WallRuntime(Runtime):
         self._start_timeout = float(start_timeout)
         self._spin = float(spin)
         self._options = LoopOptions(
-            command_timeout=float(command_timeout), spin=float(spin), lead_margin=float(lead_margin)
+            command_timeout=float(command_timeout),
+            spin=float(spin),
+            lead_margin=float(lead_margin),
+            observer_spin=float(spin),  # this process spins before each observation
         )
         self._periods = []
         for d in self._devices:

@@ -18,6 +18,7 @@ from taskforge.devices.base import Command, Driver
 from taskforge.devices.dxl import control_table as ct
 from taskforge.devices.dxl import protocol as p1
 from taskforge.devices.dxl import units
+from taskforge.devices.dxl.plausibility import BlockChecker
 from taskforge.errors import DeviceError
 
 MODEL_MX64 = 310
@@ -28,6 +29,7 @@ STAT_KEYS = (
     "timeouts",
     "checksum_errors",
     "bad_replies",
+    "implausible",
     "discarded_bytes",
     "consecutive_failures",
 )
@@ -39,8 +41,9 @@ class DxlDriver(Driver):
 
     ``exchange((current_ma,))`` returns ``(position_rad, velocity_rad_s, current_ma, load,
     voltage_v, temperature_c, error)`` or ``None`` after a recoverable failure (timeout, checksum
-    error, wrong id, short reply), counted in :attr:`stats`. ``max_failures`` consecutive failures,
-    or any error of the port itself, raise :class:`DeviceError`.
+    error, wrong id, short reply, a block that fails the plausibility checks of
+    :mod:`~taskforge.devices.dxl.plausibility`), counted in :attr:`stats`. ``max_failures``
+    consecutive failures, or any error of the port itself, raise :class:`DeviceError`.
 
     ``timeout_s`` bounds the wait for one status packet; a reply interleaved with noise may take
     up to twice that. Nothing is opened before :meth:`open`, so an unopened driver pickles.
@@ -71,6 +74,7 @@ class DxlDriver(Driver):
         self._serial: serial.Serial | None = None
         self._reader = p1.PacketReader("status")
         self._read_frame = p1.encode_read(dxl_id, ct.BLOCK_START, ct.BLOCK_LENGTH)
+        self._checker: BlockChecker | None = None
 
     def __getstate__(self) -> dict[str, Any]:
         # A copy never shares the open port: it must open() its own.
@@ -125,6 +129,9 @@ class DxlDriver(Driver):
             if ct.read_field(block, limit) != 0:
                 self._setup_write(limit, 0)
         self._setup_write("goal_torque", 0)
+        # The block as set up is the reference the plausibility checks compare against.
+        reference = self._setup_exchange(self._read_frame, ct.BLOCK_LENGTH).params
+        self._checker = BlockChecker(reference)
 
     def close(self) -> None:
         """Zero goal torque, leave torque control mode and close the port; never raises."""
@@ -151,6 +158,11 @@ class DxlDriver(Driver):
             status, cause = self._transact(self._read_frame, ct.BLOCK_LENGTH)
             if status is None:
                 return self._fail(cause)
+            implausible = self._checker.check(status.params, time.monotonic())
+            if implausible is not None:
+                self.stats["implausible"] += 1
+                self._resync()
+                return self._fail(implausible)
             self.stats["ok"] += 1
             self.stats["consecutive_failures"] = 0
             torque = units.ma_to_goal_torque(float(command[0]))

@@ -169,6 +169,7 @@ def test_open_runs_the_study_start_up_sequence(servo, make_driver):
         write("cw_angle_limit", 0),
         write("ccw_angle_limit", 0),
         write("goal_torque", 0),
+        READ_BLOCK,  # the reference block of the plausibility checks
     ]
     assert servo.get("torque_control_mode_enable") == 1
     assert driver.is_open
@@ -185,6 +186,7 @@ def test_open_skips_settings_already_made_and_is_idempotent(servo, make_driver):
         write("torque_control_mode_enable", 1),
         READ_BLOCK,
         write("goal_torque", 0),
+        READ_BLOCK,
     ]
 
 
@@ -340,7 +342,7 @@ def test_close_writes_zero_torque_and_leaves_torque_mode(servo, make_driver):
     assert servo.get("torque_control_mode_enable") == 0
     assert not driver.is_open
     driver.close()
-    assert len(servo.received()) == 10
+    assert len(servo.received()) == 11
 
 
 def test_send_safe_never_raises(servo, make_driver):
