@@ -70,6 +70,8 @@ class Driver(abc.ABC):
 
     port: str = "?"
     stats: dict[str, int]
+    #: clock time (``time.monotonic()``) at which the newest packet arrived; 0 when unknown
+    rx_time: float = 0.0
 
     @abc.abstractmethod
     def open(self) -> None:

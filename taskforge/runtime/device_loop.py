@@ -212,7 +212,9 @@ class _Loop:
         fields = self.driver.exchange(command)
         t = None
         if fields is not None:
-            t = monotonic()
+            # When the packet arrived (the driver may know better than "now": a DXL cycle
+            # writes its command after the READ reply).
+            t = getattr(self.driver, "rx_time", 0.0) or monotonic()
             row = (t, *fields)
             ch.push(row)
             self.packet = row

@@ -64,6 +64,7 @@ DRIVER_STAT_KEYS: tuple[str, ...] = (
     "timeouts",
     "checksum_errors",
     "bad_replies",
+    "implausible",
     "protocol_errors",
     "discarded_bytes",
     "resyncs",

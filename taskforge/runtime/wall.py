@@ -72,10 +72,16 @@ class _Resources:
             if p.exitcode is None:
                 p.kill()
                 p.join(1.0)
+        errors = []
         for ch in self.channels:
-            ch.close()
+            try:
+                ch.close()  # the owner unlinks even if unmapping fails
+            except Exception as exc:  # e.g. BufferError: a view of the segment is still alive
+                errors.append(exc)
         self.channels.clear()
         self.procs.clear()
+        if errors:
+            raise errors[0]
 
 
 class WallRuntime(Runtime):
@@ -114,7 +120,7 @@ class WallRuntime(Runtime):
         self._periods = []
         for d in self._devices:
             period = loop_period(self.action_cycle, d.rw_cycle)
-            if d.schedule == "polled" and abs(period - d.rw_cycle) > 1e-9 * d.rw_cycle + 1e-12:
+            if d.schedule == "polled" and abs(period - d.rw_cycle) > 1e-6 * d.rw_cycle:
                 warnings.warn(
                     f"{d.name}: action cycle {self.action_cycle}s is not an integer multiple of "
                     f"rw_cycle {d.rw_cycle}s; the loop runs at {period:.6f}s to stay in phase",

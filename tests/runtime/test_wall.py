@@ -269,6 +269,21 @@ def test_a_dead_loop_process_surfaces(tmp_path, make_runtime):
     assert info.value.port == "fake://dev0"
 
 
+def test_sigint_is_left_to_the_env_and_sigterm_stops_safely(tmp_path, make_runtime):
+    dev = fakes.make_device(tmp_path)
+    rt = make_runtime([dev])
+    pid = rt.pids[0]
+    os.kill(pid, signal.SIGINT)  # Ctrl-C reaches the whole process group: the loop ignores it
+    rt.advance(0.1)
+    rt.check()
+    os.kill(pid, signal.SIGTERM)
+    proc = rt._res.procs[0]
+    proc.join(5.0)
+    assert proc.exitcode == 0
+    events = [ev for _, ev, _ in fakes.read_log(dev.params.log)]
+    assert events[-2:] == ["safe", "close"]
+
+
 # -- shutdown -------------------------------------------------------------------------------------
 def test_close_commands_safe_and_leaves_nothing_behind(tmp_path):
     devs = [

@@ -163,6 +163,7 @@ class DxlDriver(Driver):
                 self.stats["implausible"] += 1
                 self._resync()
                 return self._fail(implausible)
+            self.rx_time = time.monotonic()
             self.stats["ok"] += 1
             self.stats["consecutive_failures"] = 0
             torque = units.ma_to_goal_torque(float(command[0]))
