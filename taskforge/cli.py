@@ -67,9 +67,10 @@ def cmd_run(args: list[str]) -> int:
     multirun = any(a in ("-m", "--multirun") for a in args)
     if not multirun:
         prepare(load_config(_overrides(args)))  # exit 2 before Hydra starts anything
+    from taskforge.config import normalize_overrides
     from taskforge.hydra_app import launch
 
-    return launch(args)
+    return launch(normalize_overrides(args))
 
 
 def _overrides(args: list[str]) -> list[str]:

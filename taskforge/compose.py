@@ -283,7 +283,7 @@ def _rewards(data: Any, ctx: BuildContext, path: str) -> list[WeightedReward]:
             raise ConfigError(sub, "a mapping {type, weight, ...}", spec)
         rest = {k: v for k, v in spec.items() if k != "weight"}
         weight = convert(float, spec.get("weight", 1.0), f"{sub}.weight")
-        term = _build_part(rest, "reward", ctx, sub)
+        term = _build_part(rest, "reward", ctx, sub, reserved=("weight",))
         out.append(WeightedReward(str(name), str(spec["type"]), float(weight), term))
     return out
 
@@ -303,7 +303,7 @@ def _reset(data: Any, ctx: BuildContext, flags: tuple[str, ...], path: str) -> l
             when = "true" if when else "false"
         cond = None if when is None else conditions.parse(when, flags, f"{sub}.when")
         rest = {key: v for key, v in spec.items() if key != "when"}
-        step = _build_part(rest, "reset", ctx, sub)
+        step = _build_part(rest, "reset", ctx, sub, reserved=("when",))
         out.append(ResetEntry(str(spec["type"]), when, cond, step))
     return out
 
@@ -324,14 +324,15 @@ def _build_list(data: Any, kind: str, ctx: BuildContext, path: str) -> list:
     return [_build_part(s, kind, ctx, f"{path}[{k}]") for k, s in enumerate(data)]
 
 
-def _build_part(spec: Any, kind: str, ctx: BuildContext, path: str) -> Any:
-    cls, params = _typed(spec, kind, path)
+def _build_part(spec: Any, kind: str, ctx: BuildContext, path: str,
+                reserved: tuple[str, ...] = ()) -> Any:
+    cls, params = _typed(spec, kind, path, reserved)
     part = cls(params, ctx, path=path)
     part.type_name = str(spec["type"])  # the registered name, for describe()
     return part
 
 
-def _typed(spec: Any, kind: str, path: str) -> tuple[type, Any]:
+def _typed(spec: Any, kind: str, path: str, reserved: tuple[str, ...] = ()) -> tuple[type, Any]:
     """Look up ``spec['type']`` in the registry and validate the rest against its Params."""
     if not isinstance(spec, Mapping):
         raise ConfigError(path, f"a mapping {{type: <{kind}>, ...}}", spec)
@@ -341,7 +342,8 @@ def _typed(spec: Any, kind: str, path: str) -> tuple[type, Any]:
     if not isinstance(type_name, str):
         raise ConfigError(f"{path}.type", f"the name of a registered {kind}", type_name)
     cls = REGISTRY.get(kind, type_name, f"{path}.type")
-    params = build_params(cls.Params, {k: v for k, v in spec.items() if k != "type"}, path)
+    params = build_params(cls.Params, {k: v for k, v in spec.items() if k != "type"}, path,
+                          ("type", *reserved))
     return cls, params
 
 

@@ -50,13 +50,29 @@ def group_options(group: str) -> list[str]:
         return sorted(loader.get_group_options(group))
 
 
+def normalize_overrides(overrides: Sequence[str]) -> list[str]:
+    """Let ``task.<key>=v`` and ``agent.<key>=v`` set keys a file leaves at their defaults.
+
+    Hydra refuses to override a key the YAML does not spell out unless it is written
+    ``++key=v``. Task and agent keys are validated against the parts' params dataclasses
+    afterwards (unknown keys are refused there, with the closest match), so they are passed as
+    ``++`` overrides; run-level keys stay strict.
+    """
+    out = []
+    for item in overrides:
+        if re.match(r"(task|agent)\.[^=]+=", item):
+            item = "++" + item
+        out.append(item)
+    return out
+
+
 def load_config(overrides: Sequence[str] = ()):
     """Compose the root config with command-line style ``overrides``; ConfigError if invalid."""
     from hydra import compose
     from hydra.errors import HydraException
     from omegaconf.errors import OmegaConfBaseException
 
-    overrides = list(overrides)
+    overrides = normalize_overrides(overrides)
     with _hydra():
         _check_group_choices(overrides)
         try:

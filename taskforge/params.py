@@ -53,11 +53,12 @@ def check_params_class(cls: Any, owner: str) -> None:
         _check_supported(hints[f.name], f"{owner}.Params.{f.name}")
 
 
-def build_params(cls: type, data: Any, path: str) -> Any:
+def build_params(cls: type, data: Any, path: str, reserved: tuple[str, ...] = ()) -> Any:
     """Validate ``data`` (a mapping) against dataclass ``cls``; return an instance.
 
     Unknown keys, missing required keys, wrong types and out-of-range values raise ConfigError
-    with the full key path.
+    with the full key path. ``reserved`` are keys the caller took out of ``data`` (``type``,
+    ``weight``...): listed among the known keys when one is misspelt.
     """
     if data is None:
         data = {}
@@ -66,7 +67,7 @@ def build_params(cls: type, data: Any, path: str) -> Any:
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     for key in data:
         if key not in fields:
-            raise UnknownNameError(join(path, key), "parameter", str(key), fields)
+            raise UnknownNameError(join(path, key), "parameter", str(key), [*fields, *reserved])
     hints = _hints(cls)
     values = {}
     for name, f in fields.items():

@@ -23,7 +23,7 @@ from taskforge.errors import DeviceError
 
 MODEL_MX64 = 310
 #: Attempts per start-up exchange before open() gives up.
-SETUP_ATTEMPTS = 3
+SETUP_ATTEMPTS = 10
 STAT_KEYS = (
     "ok",
     "timeouts",
@@ -144,6 +144,8 @@ class DxlDriver(Driver):
     def send_safe(self) -> None:
         """WRITE goal torque 0; never raises (failures are counted in :attr:`stats`)."""
         if self._serial is not None:
+            if self._checker is not None:
+                self._checker.wrote_goal_torque(0)
             self._quiet(lambda: self._write_field("goal_torque", 0))
 
     # -- the read-write cycle -----------------------------------------------------------------
@@ -158,7 +160,7 @@ class DxlDriver(Driver):
             status, cause = self._transact(self._read_frame, ct.BLOCK_LENGTH)
             if status is None:
                 return self._fail(cause)
-            implausible = self._checker.check(status.params, time.monotonic())
+            implausible = self._checker.check(status.params, time.monotonic(), status.error)
             if implausible is not None:
                 self.stats["implausible"] += 1
                 self._resync()
@@ -167,6 +169,7 @@ class DxlDriver(Driver):
             self.stats["ok"] += 1
             self.stats["consecutive_failures"] = 0
             torque = units.ma_to_goal_torque(float(command[0]))
+            self._checker.wrote_goal_torque(torque)
             self._write_field("goal_torque", torque)
         except _PORT_ERRORS as exc:
             self._close_port(ser)

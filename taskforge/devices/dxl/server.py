@@ -400,8 +400,10 @@ class DxlServer:
     ``bad_checksums``, ``replies`` (status packets sent, before garbling), ``corrupted_bytes``,
     ``dropped_bytes``, ``overflow_bytes`` (reply bytes lost because nobody read the pty);
     ``commands`` lists ``(monotonic_t, goal_current_ma)`` of every accepted Goal Torque write.
-    After ``no_reply_after`` seconds the servo is dead: frames are still read and counted but
-    neither executed nor answered.
+    After ``no_reply_after`` seconds the servo stops answering, as with a broken TX line: frames
+    are still read, counted and executed (so a safe command sent afterwards is still logged),
+    but no status packet is sent. With ``record_replies`` every reply is kept in
+    ``reply_log`` as ``(reply as built, bytes sent)`` for fault benchmarks.
     """
 
     def __init__(
@@ -416,6 +418,7 @@ class DxlServer:
         no_reply_after: float | None = None,
         overheat: bool = False,
         log_path: str | os.PathLike | None = None,
+        record_replies: bool = False,
     ):
         _check("dxl_id", isinstance(dxl_id, int) and 0 <= dxl_id <= p1.MAX_ID, "0..253", dxl_id)
         for name, rate in (("corrupt_rate", corrupt_rate), ("drop_rate", drop_rate)):
@@ -437,6 +440,7 @@ class DxlServer:
         self.log_path = log_path
         self.path: str | None = None
         self.commands: list[tuple[float, float]] = []
+        self.reply_log: list[tuple[bytes, bytes]] | None = [] if record_replies else None
         self.requests = self.bad_checksums = self.replies = 0
         self.corrupted_bytes = self.dropped_bytes = self.overflow_bytes = 0
         self.lock = threading.Lock()
@@ -527,16 +531,17 @@ class DxlServer:
             self.requests += 1
         else:
             self.bad_checksums += 1
-        if now >= self._deadline:
-            return
         reply = self.table.handle_frame(frame, now)
-        if reply is None:
+        if reply is None or now >= self._deadline:
             return
         delay = self.table.return_delay_s
         if delay > 0.0:
             time.sleep(delay)
         self.replies += 1
-        self._send(master, self._garble(reply))
+        sent = self._garble(reply)
+        if self.reply_log is not None:
+            self.reply_log.append((reply, sent))
+        self._send(master, sent)
 
     def _garble(self, reply: bytes) -> bytes:
         if not (self.corrupt_rate or self.drop_rate):

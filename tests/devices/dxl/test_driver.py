@@ -229,13 +229,13 @@ def test_driver_pickles_before_open(servo):
 # -- exchange -------------------------------------------------------------------------------
 def test_exchange_returns_converted_fields_and_writes_goal_torque(servo, make_driver):
     driver = make_driver(servo)
-    driver.open()
     servo.set("present_position", 3000)
+    servo.set("present_temperature", 81)  # above the 80 C limit: the overheating bit is real
+    driver.open()
     servo.set("present_speed", 1024 | 100)
     servo.set("present_load", 200)
     servo.set("current", 2048 - 60)
     servo.set("present_voltage", 121)
-    servo.set("present_temperature", 41)
     servo.error = p1.ERR_OVERHEATING
     fields = driver.exchange((-300.0,))
     assert fields == pytest.approx(
@@ -245,7 +245,7 @@ def test_exchange_returns_converted_fields_and_writes_goal_torque(servo, make_dr
             units.current_to_ma(2048 - 60),
             units.load_to_fraction(200),
             12.1,
-            41.0,
+            81.0,
             4.0,
         )
     )

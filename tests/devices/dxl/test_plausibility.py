@@ -30,14 +30,14 @@ def compensating_flip(data: bytearray, a: int, b: int, bit: int) -> bytearray:
     return out
 
 
-def test_a_compensating_double_flip_passes_the_checksum_but_not_the_eeprom_check():
+def test_a_compensating_double_flip_passes_the_checksum_but_not_the_constant_check():
     ref = block(present_position=2048, present_temperature=30)
     bad = compensating_flip(ref, 36, 3, 0)  # position +1, id -1
     head = bytes([1, 76, 0])
     assert p1.checksum(head + bytes(bad)) == p1.checksum(head + bytes(ref))
     checker = BlockChecker(ref)
     assert checker.check(bytes(ref), 0.0) is None
-    assert "EEPROM" in checker.check(bytes(bad), 0.01)
+    assert "differs from the set-up block" in checker.check(bytes(bad), 0.01)
 
 
 @pytest.mark.parametrize(

@@ -347,7 +347,7 @@ def test_no_reply_after_stops_replies(serve):
     assert transact(port, p1.encode_ping(1)) == b""
     assert transact(port, p1.encode_write(1, 25, b"\x01")) == b""
     assert (server.requests, server.replies) == (3, 1)
-    assert server.table.field("led") == 0  # a dead servo executes nothing either
+    assert server.table.field("led") == 1  # its TX line is dead: it still executes commands
 
 
 def test_command_log_gets_one_flushed_line_per_goal_torque_write(serve, tmp_path):
