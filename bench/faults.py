@@ -104,24 +104,22 @@ def servo_lost(kind: str) -> dict:
         log = Path(tmp) / "commands.csv"
         args = ["--log", str(log)] + (["--no-reply-after", "3.0"] if kind == "silent" else [])
         with serve_subprocess(args) as (path, proc):
+            t_started = time.monotonic()  # the silent servo's clock starts with the server
             task = load_task("dxl_reacher", [f"task.devices.dxl.transport=serial://{path}"])
             env = TimedEnv(task, clock="wall")
             try:
                 env.reset(seed=0)
-                # the silent servo stops answering 3 s after the server started
-                t_fault = time.monotonic() + 3.0 if kind == "silent" else None
+                t_fault = t_started + 3.0 if kind == "silent" else None
                 t_kill = time.monotonic() + 1.0
                 while True:
                     if kind == "killed" and t_fault is None and time.monotonic() > t_kill:
                         t_fault = time.monotonic()
                         proc.send_signal(signal.SIGKILL)
-                    try:
-                        _, _, term, trunc, _ = env.step([HOLD_ACTION])
-                    except DeviceError as exc:
-                        t_error, message = time.monotonic(), str(exc)
-                        break
+                    _, _, term, trunc, _ = env.step([HOLD_ACTION])
                     if term or trunc:
                         env.reset()
+            except DeviceError as exc:  # from a step or from a reset step's wait
+                t_error, message = time.monotonic(), str(exc)
             finally:
                 env.close()
         zero = _first_zero_after(log, t_fault) if kind == "silent" else None

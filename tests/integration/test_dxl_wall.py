@@ -292,23 +292,13 @@ def test_corrupt_rate_is_a_plain_override():
     assert task.devices["dxl"].params.sim.corrupt_rate == 0.01
 
 
-@pytest.mark.xfail(reason="BUG: at 1 % corrupted bytes 55 % of the 80-byte block replies fail and "
-                          "the driver gives up after max_failures=10 consecutive single-attempt "
-                          "READs: the run stops with a DeviceError (seed 0: at the first steps)",
-                   raises=DeviceError, strict=True)
 def test_one_percent_corrupted_bytes_do_not_stop_a_run():
+    # 1 % of the reply bytes flipped: about half of the 80-byte block replies fail their checksum
     done, tel = _corrupted_run(["task.devices.dxl.sim.corrupt_rate=0.01"])
     assert done == 150
-    assert tel["checksum_errors"] + tel["implausible"] + tel["bad_replies"] > 0
-
-
-def test_corrupted_bytes_are_detected_and_counted():
-    # The same line with a failure budget that 1 % corruption cannot exhaust (0.55 ** 100).
-    done, tel = _corrupted_run(["task.devices.dxl.sim.corrupt_rate=0.01",
-                                "task.devices.dxl.max_failures=100"])
-    assert done == 150
+    failed = tel["checksum_errors"] + tel["implausible"] + tel["bad_replies"]
     assert tel["checksum_errors"] > 0
-    assert tel["checksum_errors"] + tel["implausible"] + tel["bad_replies"] > 0.2 * tel["cycles"]
+    assert failed > 0.2 * tel["cycles"]
     assert tel["ok"] > 0.2 * tel["cycles"]
 
 
@@ -352,7 +342,8 @@ def silent_servo(tmp_path_factory):
     args = ["--log", str(log), "--no-reply-after", "1.0", "--position-deg", "-75"]
     with serve_subprocess(args) as (path, _proc):
         silent = monotonic() + 1.0  # the server set its deadline before printing the path
-        env = TimedEnv(wire_task(path), clock="wall")
+        task = wire_task(path)
+        env = TimedEnv(task, clock="wall")
         steps, error = 0, None
         try:
             env.reset(seed=0)  # may already fail on a very slow machine: still a valid run
@@ -369,7 +360,8 @@ def silent_servo(tmp_path_factory):
         else:
             close_error = None
     return {"path": path, "log": log, "silent": silent, "failed": failed, "steps": steps,
-            "error": error, "close_error": close_error, "telemetry": env.last_telemetry}
+            "error": error, "close_error": close_error, "telemetry": env.last_telemetry,
+            "max_failures": task.devices["dxl"].params.max_failures}
 
 
 def test_silent_servo_raises_naming_the_port_and_gets_zero_current(silent_servo):
@@ -378,29 +370,32 @@ def test_silent_servo_raises_naming_the_port_and_gets_zero_current(silent_servo)
     assert s["error"].port == s["path"]
     assert s["path"] in str(s["error"])
     assert s["close_error"] is None
-    # 10 read timeouts (~0.1 s) after the silence; not before it (the servo answered until then)
+    # max_failures failed reads after the silence; not before it (the servo answered until then)
     assert s["silent"] - 0.5 < s["failed"] < s["silent"] + 3.0
     rows = read_log(s["log"])
     times = [t for t, _ in rows]
     assert times == sorted(times)  # monotonic time
     assert any(ma == HOLD_MA for _, ma in rows) or s["steps"] == 0
-    # A silent servo gets no command (a failed READ skips the WRITE) until the loop gives up and
-    # writes its safe command, which the servo still executes.
+    # A silent servo gets no command but zero current once reads fail (a failed READ skips the
+    # WRITE; the driver may write zero current on failing cycles), and the loop's safe command
+    # when it gives up, which the servo still executes: every write after the silence is 0 mA,
+    # and the last one comes at the failure, max_failures read-write cycles into the silence.
     after = [(t, ma) for t, ma in rows if t > s["silent"] + 0.05]
-    assert after, f"no Goal Torque write after the silence: {rows[-5:]}"
-    assert after[0][1] == 0.0, after[:5]
+    assert after, f"no Goal Torque write after the silence ({s['steps']} steps ran): {rows[-5:]}"
     assert all(ma == 0.0 for _, ma in after), after
-    assert after[0][0] < s["failed"] + 1.0
+    last = after[-1][0]
+    assert last > s["silent"] + 0.5 * s["max_failures"] * 0.010, (after, s)
+    assert abs(last - s["failed"]) < 1.0, (after, s)
 
 
 @pytest.mark.xfail(reason="BUG: the device loop does not mirror the driver's stats of the failing "
-                          "cycle: telemetry at close shows 9 consecutive failures for a "
-                          "'10 consecutive reads' DeviceError", strict=True)
+                          "cycle: telemetry at close shows max_failures - 1 consecutive failures "
+                          "for a 'max_failures consecutive reads' DeviceError", strict=True)
 def test_telemetry_at_close_counts_the_failing_cycle(silent_servo):
     assert isinstance(silent_servo["error"], DeviceError)
-    tel = silent_servo["telemetry"]["dxl"]
-    assert tel["consecutive_failures"] >= 10  # DxlParams.max_failures default
-    assert tel["timeouts"] >= 10
+    n = silent_servo["max_failures"]
+    assert f"for {n} consecutive reads" in str(silent_servo["error"])
+    assert silent_servo["telemetry"]["dxl"]["consecutive_failures"] == n
 
 
 # -- 4. the env process killed ------------------------------------------------------------------
@@ -477,12 +472,14 @@ def test_first_observation_is_newer_than_the_reset():
     rng = np.random.default_rng(1)
     try:
         for seed in range(3):
+            called = monotonic()
             _, info = env.reset(seed=seed)
-            returned = monotonic()
             age = info["packet_age"]["dxl"]
-            assert age < A, info  # built from a packet newer than the reset's end (one cycle ago)
-            packet = env.runtime.buffer(0).latest()
-            assert returned - packet[0] < A + 0.02
+            # the observation instant is one action cycle after the reset's end: a packet younger
+            # than one cycle was received after the reset procedure (and the re-phase) ended
+            assert -0.005 < age < A, info
+            observed_at = env._state.now
+            assert observed_at - age > called  # the packet is not one from before the reset
             for _ in range(5):  # move away a little: the next reset's move has work to do
                 env.step(rng.uniform(-1.0, 1.0, 1))
     finally:

@@ -62,8 +62,9 @@ class DxlParams(DeviceParams):
     """Serial baud rate (the study ran 1,000,000)."""
     status_timeout: float = param(0.005, gt=0.0, le=1.0, unit="s")
     """How long to wait for a status packet."""
-    max_failures: int = param(10, ge=1, le=10_000)
-    """Consecutive failed cycles before a DeviceError."""
+    max_failures: int = param(25, ge=1, le=10_000)
+    """Consecutive failed cycles before a DeviceError (25 x 10 ms: a line that loses half its
+    packets, as with 1 % corrupted bytes, still runs; a silent servo fails in 0.25 s)."""
     limits: DxlLimits = param(default_factory=DxlLimits)
     sim: DxlSimParams = param(default_factory=DxlSimParams)
 

@@ -45,6 +45,9 @@ class DxlDriver(Driver):
     :mod:`~taskforge.devices.dxl.plausibility`), counted in :attr:`stats`. ``max_failures``
     consecutive failures, or any error of the port itself, raise :class:`DeviceError`.
 
+    After ``safe_after`` consecutive failed reads the driver writes zero current on every
+    failing cycle (the servo may still hear while it cannot be heard), until a read succeeds.
+
     ``timeout_s`` bounds the wait for one status packet; a reply interleaved with noise may take
     up to twice that. Nothing is opened before :meth:`open`, so an unopened driver pickles.
     """
@@ -58,6 +61,7 @@ class DxlDriver(Driver):
         timeout_s: float = 0.005,
         max_failures: int = 10,
         return_delay_zero: bool = True,
+        safe_after: int = 3,
     ):
         if not 0 <= dxl_id <= p1.MAX_ID:
             raise ValueError(f"dxl_id must be 0..{p1.MAX_ID}, got {dxl_id}")
@@ -68,6 +72,7 @@ class DxlDriver(Driver):
         self.baud = baud
         self.timeout_s = timeout_s
         self.max_failures = max_failures
+        self.safe_after = safe_after
         self.return_delay_zero = return_delay_zero
         self.stats: dict[str, int] = dict.fromkeys(STAT_KEYS, 0)
         self.status_return_level = 2
@@ -179,6 +184,9 @@ class DxlDriver(Driver):
     def _fail(self, cause: str) -> None:
         self.stats["consecutive_failures"] += 1
         count = self.stats["consecutive_failures"]
+        if count >= self.safe_after:
+            # Blind for safe_after cycles: stop the motor until the servo is heard again.
+            self.send_safe()
         if count >= self.max_failures:
             raise DeviceError(
                 self.port,

@@ -299,8 +299,12 @@ def test_consecutive_timeouts_raise_device_error_naming_the_port(servo, make_dri
     ) as info:
         driver.exchange((0.0,))
     assert info.value.port == servo.path
-    assert driver.stats["timeouts"] == 10
+    assert driver.stats["timeouts"] >= 10  # the reads, and the safe writes' acknowledgements
     assert time.monotonic() - started < 1.0
+    # from the third failed read on, each failing cycle writes zero current
+    zero = write("goal_torque", 0)
+    assert servo.received()[-1] == zero
+    assert servo.received().count(zero) >= 8
 
 
 def test_hung_up_line_raises_device_error(servo, make_driver):
