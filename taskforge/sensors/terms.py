@@ -109,3 +109,34 @@ class PreviousAction(ObservationTerm):
         if self._scale == 1.0:
             return state.action
         return [a * self._scale for a in state.action]
+
+
+@dataclass(frozen=True)
+class WindowMeanParams:
+    device: str = param(doc="device name in this task")
+    field: str = param(doc="packet field")
+    window: int = param(ge=1, doc="how many of the newest packets are averaged")
+    scale: float = param(1.0, doc="the mean is multiplied by this")
+
+
+@register("observation", "window_mean")
+class WindowMean(ObservationTerm):
+    """Mean of a packet field over the newest ``window`` packets (fewer right after start)."""
+
+    Params = WindowMeanParams
+
+    def __init__(self, params: WindowMeanParams, ctx: BuildContext, *, path: str):
+        super().__init__(params, ctx, path=path)
+        self._dev, self._idx = ctx.field(params.device, params.field, f"{path}.field",
+                                         f"{path}.device")
+        ctx.window(params.device, params.window, f"{path}.window")
+        spec = ctx.devices[params.device].packet_fields[self._idx - 1]
+        lo, hi = spec.low * params.scale, spec.high * params.scale
+        self.label = f"{params.device}.{params.field}@mean{params.window}"
+        self.names = (self.label,)
+        self.low, self.high = (min(lo, hi),), (max(lo, hi),)
+
+    def compute(self, state: StepState) -> tuple[float, ...]:
+        packets = state.buffers[self._dev].window(self.params.window)
+        i = self._idx
+        return (sum(p[i] for p in packets) / len(packets) * self.params.scale,)
