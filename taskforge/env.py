@@ -107,12 +107,13 @@ class TimedEnv(gym.Env):
         rt.wait_cycle()  # the first observation: packets newer than the reset's end
         rt.check()
         st.step, st.t, st.now = 0, 0.0, rt.now()
+        st.capture()
         st.action, st.prev_action, st.outcome = list(self._zero), list(self._zero), {}
         for part in (*self.task.observations, *(r.term for r in self.task.rewards),
                      *self.task.terminations):
             part.reset(st)
         self._done = False
-        return self._observe(st), {"packet_age": self._ages(st.now), "reset_log": ctx.log}
+        return self._observe(st), {"packet_age": self._ages(st), "reset_log": ctx.log}
 
     def step(self, action: Any):
         if self._done:
@@ -131,6 +132,7 @@ class TimedEnv(gym.Env):
         st.step += 1
         st.t = st.step * self.task.timing.action_cycle
         st.now = rt.now()
+        st.capture()
         obs = self._observe(st)
         reward, parts = 0.0, {}
         for name, w, term in self._terms:
@@ -152,7 +154,7 @@ class TimedEnv(gym.Env):
                     terminated = True
         self.missed_total += timing.missed
         info = {"cycle": timing.cycle, "lateness": timing.lateness, "missed": timing.missed,
-                "packet_age": self._ages(st.now), "reward_terms": parts}
+                "packet_age": self._ages(st), "reward_terms": parts}
         if terminated or truncated:
             info["reason"] = reason
             self._finish(terminated, truncated)
@@ -186,13 +188,11 @@ class TimedEnv(gym.Env):
             values.extend(term.compute(st))
         return np.array(values, dtype=np.float32)
 
-    def _ages(self, now: float) -> dict[str, float]:
-        rt = self._runtime
-        out = {}
-        for i, name in enumerate(self._names):
-            p = rt.buffer(i).latest()
-            out[name] = math.inf if p is None else now - p[0]
-        return out
+    def _ages(self, st: StepState) -> dict[str, float]:
+        """Age of the packet each device's terms saw, at the observation instant."""
+        now = st.now
+        return {name: math.inf if p is None else now - p[0]
+                for name, p in zip(self._names, st.latest)}
 
     def _hold_all(self, commands: list[tuple]) -> None:
         for i, cmd in enumerate(commands):

@@ -57,6 +57,12 @@ class StepState:
     t: float = 0.0  #: episode time in seconds (step x action cycle)
     now: float = 0.0  #: runtime clock time of the observation
     outcome: dict[str, bool] = field(default_factory=dict)  #: flags terms set for the episode
+    #: the newest packet of each device, taken once per step so every term sees the same one
+    latest: list = field(default_factory=list)
+
+    def capture(self) -> None:
+        """Take each device's newest packet (the env calls this after each cycle)."""
+        self.latest = [b.latest() for b in self.buffers]
 
 
 @dataclass

@@ -61,7 +61,7 @@ class DeviceLimit(TerminationTerm):
         self.fatal = params.fatal
 
     def check(self, state: StepState) -> str | None:
-        value = state.buffers[self._dev].latest()[self._idx]
+        value = state.latest[self._dev][self._idx]
         p = self.params
         if value > self._above:
             return f"{p.device}.{p.field} = {value:g} above the limit {p.above:g}"

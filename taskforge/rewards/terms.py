@@ -35,7 +35,7 @@ class _FieldToTarget(RewardTerm):
         self._c = params.component
 
     def distance(self, state: StepState) -> float:
-        value = state.buffers[self._dev].latest()[self._idx]
+        value = state.latest[self._dev][self._idx]
         return abs(self._target.value(state.t)[self._c] - value)
 
 

@@ -161,6 +161,8 @@ class _Loop:
             else:
                 port, message = self.port, f"device loop failed: {type(exc).__name__}: {exc}"
                 traceback.print_exc(file=sys.stderr)
+            if self.driver is not None:
+                self._mirror(monotonic())  # the failing cycle's counters too
             ch.set_failed(port, message)
             self._release()
             return EXIT_FAILED

@@ -39,7 +39,7 @@ class _FieldTerm(ObservationTerm):
         self._scale = params.scale
 
     def compute(self, state: StepState) -> tuple[float, ...]:
-        return (state.buffers[self._dev].latest()[self._idx] * self._scale,)
+        return (state.latest[self._dev][self._idx] * self._scale,)
 
 
 @register("observation", "device_field")
@@ -112,31 +112,24 @@ class PreviousAction(ObservationTerm):
 
 
 @dataclass(frozen=True)
-class WindowMeanParams:
-    device: str = param(doc="device name in this task")
-    field: str = param(doc="packet field")
-    window: int = param(ge=1, doc="how many of the newest packets are averaged")
-    scale: float = param(1.0, doc="the mean is multiplied by this")
+class WindowMeanParams(FieldParams):
+    window: int = param(1, ge=1, doc="how many of the newest packets are averaged")
 
 
 @register("observation", "window_mean")
-class WindowMean(ObservationTerm):
-    """Mean of a packet field over the newest ``window`` packets (fewer right after start)."""
+class WindowMean(_FieldTerm):
+    """Mean of a packet field over the newest ``window`` packets (fewer right after start),
+    times ``scale``."""
 
     Params = WindowMeanParams
 
     def __init__(self, params: WindowMeanParams, ctx: BuildContext, *, path: str):
         super().__init__(params, ctx, path=path)
-        self._dev, self._idx = ctx.field(params.device, params.field, f"{path}.field",
-                                         f"{path}.device")
         ctx.window(params.device, params.window, f"{path}.window")
-        spec = ctx.devices[params.device].packet_fields[self._idx - 1]
-        lo, hi = spec.low * params.scale, spec.high * params.scale
-        self.label = f"{params.device}.{params.field}@mean{params.window}"
+        self.label = f"{self.label}@mean{params.window}"
         self.names = (self.label,)
-        self.low, self.high = (min(lo, hi),), (max(lo, hi),)
 
     def compute(self, state: StepState) -> tuple[float, ...]:
         packets = state.buffers[self._dev].window(self.params.window)
         i = self._idx
-        return (sum(p[i] for p in packets) / len(packets) * self.params.scale,)
+        return (sum(p[i] for p in packets) / len(packets) * self._scale,)

@@ -388,9 +388,6 @@ def test_silent_servo_raises_naming_the_port_and_gets_zero_current(silent_servo)
     assert abs(last - s["failed"]) < 1.0, (after, s)
 
 
-@pytest.mark.xfail(reason="BUG: the device loop does not mirror the driver's stats of the failing "
-                          "cycle: telemetry at close shows max_failures - 1 consecutive failures "
-                          "for a 'max_failures consecutive reads' DeviceError", strict=True)
 def test_telemetry_at_close_counts_the_failing_cycle(silent_servo):
     assert isinstance(silent_servo["error"], DeviceError)
     n = silent_servo["max_failures"]

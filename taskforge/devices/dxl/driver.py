@@ -80,6 +80,7 @@ class DxlDriver(Driver):
         self._reader = p1.PacketReader("status")
         self._read_frame = p1.encode_read(dxl_id, ct.BLOCK_START, ct.BLOCK_LENGTH)
         self._checker: BlockChecker | None = None
+        self._unacked = False
 
     def __getstate__(self) -> dict[str, Any]:
         # A copy never shares the open port: it must open() its own.
@@ -162,6 +163,9 @@ class DxlDriver(Driver):
         """
         ser = self._require_open()
         try:
+            if self._unacked:  # a late acknowledgement of the blind safe write
+                self._unacked = False
+                self._resync()
             status, cause = self._transact(self._read_frame, ct.BLOCK_LENGTH)
             if status is None:
                 return self._fail(cause)
@@ -185,8 +189,12 @@ class DxlDriver(Driver):
         self.stats["consecutive_failures"] += 1
         count = self.stats["consecutive_failures"]
         if count >= self.safe_after:
-            # Blind for safe_after cycles: stop the motor until the servo is heard again.
-            self.send_safe()
+            # Blind for safe_after cycles: stop the motor until the servo is heard again. No
+            # wait for the acknowledgement (the servo is not being heard); the next cycle drops
+            # it before its READ.
+            self._checker.wrote_goal_torque(0)
+            self._quiet(lambda: self._send(self._write_frame("goal_torque", 0)))
+            self._unacked = True
         if count >= self.max_failures:
             raise DeviceError(
                 self.port,

@@ -301,8 +301,12 @@ def test_consecutive_timeouts_raise_device_error_naming_the_port(servo, make_dri
     assert info.value.port == servo.path
     assert driver.stats["timeouts"] >= 10  # the reads, and the safe writes' acknowledgements
     assert time.monotonic() - started < 1.0
-    # from the third failed read on, each failing cycle writes zero current
+    # from the third failed read on, each failing cycle writes zero current (not waiting for
+    # an acknowledgement, so give the fake a moment to take the last one in)
     zero = write("goal_torque", 0)
+    deadline = time.monotonic() + 1.0
+    while servo.received()[-1] != zero and time.monotonic() < deadline:
+        time.sleep(0.01)
     assert servo.received()[-1] == zero
     assert servo.received().count(zero) >= 8
 
