@@ -146,6 +146,7 @@ class TimedEnv(gym.Env):
             if why is not None:
                 if term.fatal:
                     self._finish(True, False)
+                    self._hold_all(self._safes)
                     raise RunStopped(why)
                 reason = reason or why
                 if term.truncates:

@@ -32,8 +32,14 @@ def _job(cfg: DictConfig) -> float | None:
     except TaskforgeError as exc:
         print(f"taskforge: error: {exc}", file=sys.stderr)
         sys.exit(1)
+    t = summary["timing"]
+    mean = summary["mean_return"]
+    print(f"{summary['episodes']} episodes, mean return "
+          f"{'n/a' if mean is None else f'{mean:.4f}'}; missed cycles {t['missed_cycles']}, "
+          f"cycle error p99 {t['cycle_error_ms']['p99']} ms, packet age p99 "
+          f"{t['packet_age_ms']['p99']} ms")
     print(f"run directory: {run_dir}")
-    return summary.get("mean_return")
+    return mean
 
 
 def launch(args: Sequence[str]) -> int:

@@ -1,7 +1,9 @@
 """``taskforge run``: one run of an agent on a task, written to its own directory.
 
 The run directory holds ``config.yaml`` (the resolved config that rebuilds the run),
-``episodes.csv`` (one flushed row per finished episode), ``timing.json`` (cycle, lateness,
+``episodes.csv`` (one flushed row per finished episode: ``wall_time_s`` is wall time since the
+start, ``sim_time_s`` the runtime clock's time since the first observation, which is simulated
+time on the simulated clock), ``timing.json`` (cycle, lateness,
 missed-cycle and packet-age statistics, device counters) and ``run.log`` (reset messages and
 episode-ending reasons such as a temperature limit).
 """
@@ -105,6 +107,7 @@ class _Timing:
     def summary(self) -> dict:
         err = np.abs(np.asarray(self.cycles[1:]) - self.dt) * 1e3 if len(self.cycles) > 1 else []
         ages = np.asarray(self.ages) * 1e3
+        late = np.asarray(self.lateness) * 1e3
 
         def pct(a, q):
             return round(float(np.percentile(a, q)), 4) if len(a) else None
@@ -115,13 +118,16 @@ class _Timing:
             "cycle_error_ms": {"p50": pct(err, 50), "p99": pct(err, 99),
                                "max": pct(err, 100)},
             "mean_cycle_ms": round(float(np.mean(self.cycles)) * 1e3, 6) if self.cycles else None,
+            "lateness_ms": {"p50": pct(late, 50), "p99": pct(late, 99), "max": pct(late, 100)},
             "missed_cycles": self.missed,
             "packet_age_ms": {"p50": pct(ages, 50), "p99": pct(ages, 99), "max": pct(ages, 100)},
         }
 
 
 def execute(prep: Prepared, run_dir: Path) -> dict:
-    """Run ``prep`` and write the run directory. Returns the timing summary."""
+    """Run ``prep`` and write the run directory. Returns the run's summary: ``episodes``,
+    ``mean_return`` (over every finished episode, the study's performance measure) and the
+    timing summary also written to ``timing.json``."""
     run_dir.mkdir(parents=True, exist_ok=True)
     _write_config(prep.config, run_dir / "config.yaml")
     p = prep.params
@@ -131,7 +137,7 @@ def execute(prep: Prepared, run_dir: Path) -> dict:
     timing = _Timing(prep.task.timing.action_cycle)
     try:
         agent = prep.agent_cls(prep.agent_params, agent_spec(env), seed=p.seed)
-        _loop(env, agent, p, run_dir, timing)
+        returns = _loop(env, agent, p, run_dir, timing)
     finally:
         env.close()
         log.removeHandler(handler)
@@ -139,10 +145,13 @@ def execute(prep: Prepared, run_dir: Path) -> dict:
     summary = timing.summary()
     summary["devices"] = _telemetry(env)
     (run_dir / "timing.json").write_text(json.dumps(summary, indent=2))
-    return summary
+    mean = float(np.mean(returns)) if returns else None
+    return {"episodes": len(returns), "mean_return": mean, "timing": summary}
 
 
-def _loop(env: TimedEnv, agent: Agent, p: RunParams, run_dir: Path, timing: _Timing) -> None:
+def _loop(env: TimedEnv, agent: Agent, p: RunParams, run_dir: Path,
+          timing: _Timing) -> list[float]:
+    """Run ``p.steps`` steps; write one row per finished episode; return the returns."""
     bar = _progress(p)
     t_start = time.monotonic()
     with (run_dir / "episodes.csv").open("w", newline="") as fh:
@@ -151,6 +160,7 @@ def _loop(env: TimedEnv, agent: Agent, p: RunParams, run_dir: Path, timing: _Tim
         fh.flush()
         steps, episode, returns = 0, 0, []
         obs, info = env.reset(seed=p.seed)
+        t_clock = env.runtime.now()
         _log_resets(info)
         agent.reset(obs, info)
         ep_return, ep_len, missed_before = 0.0, 0, 0
@@ -171,7 +181,7 @@ def _loop(env: TimedEnv, agent: Agent, p: RunParams, run_dir: Path, timing: _Tim
                 "episode": episode, "return": round(ep_return, 6), "length": ep_len,
                 "reason": reason, "seed": p.seed,
                 "wall_time_s": round(time.monotonic() - t_start, 4),
-                "sim_time_s": round(env.runtime.now(), 4), "total_steps": steps,
+                "sim_time_s": round(env.runtime.now() - t_clock, 4), "total_steps": steps,
                 **timing.episode_row(missed_before),
             })
             fh.flush()
@@ -186,6 +196,7 @@ def _loop(env: TimedEnv, agent: Agent, p: RunParams, run_dir: Path, timing: _Tim
                 agent.reset(obs, info)
         bar.update(ep_len)
         bar.close()
+    return returns
 
 
 def _log_resets(info: dict) -> None:

@@ -73,6 +73,11 @@ class LocalBuffer(PacketBuffer):
         self._ring.append(packet)
         self._count += 1
 
+    def reset_to(self, other: LocalBuffer) -> None:
+        """Take ``other``'s packets and count in place (keeps views of this buffer valid)."""
+        self._ring = deque(other._ring, maxlen=other._ring.maxlen)
+        self._count = other._count
+
     def latest(self) -> Packet | None:
         return self._ring[-1] if self._ring else None
 

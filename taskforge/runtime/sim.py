@@ -20,7 +20,13 @@ _ON_TIME = CycleTiming(0.0, 0.0, 0)
 
 
 class SimRuntime(Runtime):
-    """Simulated clock over the devices' in-process simulators."""
+    """Simulated clock over the devices' in-process simulators.
+
+    Time is kept in integer nanoseconds, and each device's packets are stamped at whole
+    multiples of its read-write cycle, so no float error accumulates and a packet is never
+    stamped after the clock: ``advance(d)`` runs every read-write cycle that ends by ``now + d``
+    (several short advances add up to the cycles they span).
+    """
 
     clock = "sim"
 
@@ -39,10 +45,11 @@ class SimRuntime(Runtime):
         self._sims: list[SimDevice] = []
         self._buffers: list[LocalBuffer] = []
         self._commands: list[Command] = []
-        self._t = 0.0
+        self._rw_ns = [round(d.rw_cycle * 1e9) for d in self.devices]
+        self._cycle_ns = round(self.action_cycle * 1e9)
+        self._done = [0] * len(self.devices)  # read-write cycles run, per device
+        self._ns = 0
         self._started = False
-        # Substeps per action cycle, per device (composition checked the multiple).
-        self._subs = [max(1, round(self.action_cycle / d.rw_cycle)) for d in self.devices]
         self._timing = CycleTiming(self.action_cycle, 0.0, 0)
 
     def start(self) -> None:
@@ -60,45 +67,56 @@ class SimRuntime(Runtime):
         self._started = True
 
     def restart(self, seed: int) -> None:
-        """Rebuild every simulator from its initial state with ``seed`` (time back to 0)."""
+        """Rebuild every simulator from its initial state with ``seed`` (time back to 0).
+
+        The buffers are emptied in place, so views held by the env stay valid."""
         self.seed = seed
+        old = self._buffers
         self._sims, self._buffers, self._commands = [], [], []
-        self._t = 0.0
+        self._done = [0] * len(self.devices)
+        self._ns = 0
         self._started = False
         self.start()
+        for keep, fresh in zip(old, self._buffers):
+            keep.reset_to(fresh)
+        self._buffers = old
 
     def close(self) -> None:
         self._commands = [d.safe_command() for d in self.devices]
 
     def now(self) -> float:
-        return self._t
+        return self._ns * 1e-9
 
     def send(self, device: int, command: Command) -> None:
         self._commands[device] = command
 
     def advance(self, duration: float) -> None:
-        """Advance by ``duration`` rounded to whole read-write cycles of each device."""
-        for i, dev in enumerate(self.devices):
-            self._run(i, round(duration / dev.rw_cycle), dev.rw_cycle)
-        self._t += duration
+        """Advance the clock by ``duration``; run every read-write cycle that ends by then."""
+        self._ns += max(0, round(duration * 1e9))
+        self._catch_up()
 
-    def _run(self, i: int, n: int, rw: float) -> None:
+    def _catch_up(self) -> None:
+        ns = self._ns
+        for i, rw in enumerate(self._rw_ns):
+            n = ns // rw - self._done[i]
+            if n > 0:
+                self._run(i, n)
+
+    def _run(self, i: int, n: int) -> None:
         sim, buf, dev = self._sims[i], self._buffers[i], self.devices[i]
-        cmd = self._commands[i]
-        t = self._t
-        filt = dev.filter
-        for k in range(1, n + 1):
+        cmd, rw_ns, filt = self._commands[i], self._rw_ns[i], dev.filter
+        rw, first = dev.rw_cycle, self._done[i] + 1
+        for k in range(first, first + n):
             fields = sim.step(filt(cmd, buf.latest()), rw)
-            buf.append((t + k * rw, *fields))
+            buf.append((k * rw_ns * 1e-9, *fields))
+        self._done[i] += n
 
     def rephase(self) -> None:
         """Nothing to do: simulated time has no phase error."""
 
     def wait_cycle(self) -> CycleTiming:
-        t = self._t
-        for i, dev in enumerate(self.devices):
-            self._run(i, self._subs[i], dev.rw_cycle)
-        self._t = t + self.action_cycle
+        self._ns += self._cycle_ns
+        self._catch_up()
         return self._timing
 
     def buffer(self, device: int) -> LocalBuffer:

@@ -128,7 +128,7 @@ class DxlMX64(Device):
         imax = self._imax
         i = imax if i > imax else (-imax if i < -imax else i)
         if packet is not None:
-            if packet[6] >= self._tmax:
+            if packet[6] > self._tmax:
                 return (0.0,)
             pos = packet[1]
             if pos < self._lo and i < self._push:
