@@ -12,15 +12,9 @@ import serial
 from taskforge.devices.dxl import control_table as ct
 from taskforge.devices.dxl import protocol as p1
 from taskforge.devices.dxl import units
+from taskforge.devices.dxl.firmware import MAX_STEP_S, ControlTable, InstructionFramer
 from taskforge.devices.dxl.model import MX64Model
-from taskforge.devices.dxl.server import (
-    MAX_STEP_S,
-    ControlTable,
-    DxlServer,
-    InstructionFramer,
-    main,
-    serve_subprocess,
-)
+from taskforge.devices.dxl.server import DxlServer, main, serve_subprocess
 from taskforge.errors import DeviceError, ProtocolError
 
 STATUS = 6  # bytes of a status packet without parameters
