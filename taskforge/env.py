@@ -220,7 +220,6 @@ def make_runtime(task: Task, clock: str, *, seed: int, stack: contextlib.ExitSta
     from taskforge.runtime.wall import WallRuntime
 
     served = [stack.enter_context(d.serve()) if d.is_sim else d for d in devices]
-    timeout = min(d.params.command_timeout for d in devices)
-    runtime = WallRuntime(served, task.timing.action_cycle, command_timeout=timeout)
+    runtime = WallRuntime(served, task.timing.action_cycle)
     stack.callback(runtime.close)
     return runtime

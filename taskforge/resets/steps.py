@@ -75,7 +75,9 @@ class MoveTo(ResetStep):
         err = vel = math.inf
         while rt.now() < t_end:
             packet = rt.buffer(self._dev).latest()
-            err, vel = self.goal - packet[self._idx], packet[self._vel]
+            # the shorter way around (the position wraps at +-pi)
+            err = (self.goal - packet[self._idx] + math.pi) % (2 * math.pi) - math.pi
+            vel = packet[self._vel]
             if abs(err) < p.tolerance_rad and abs(vel) < p.velocity_tolerance:
                 break
             u = p.gain * err - p.damping * vel

@@ -64,8 +64,10 @@ class LoopOptions:
     command_timeout: float = 1.0  #: s; an older command is replaced by the safe command
     spin: float = 0.0005  #: s of busy-wait before each polled cycle start
     lead_margin: float = 0.0005  #: s; added to the measured exchange duration to form the lead
-    lead_window: int = 64  #: recent exchanges the duration is measured over
-    lead_quantile: float = 0.5  #: quantile of those durations (0.5: the median)
+    lead_window: int = 128  #: recent exchanges the duration is measured over
+    #: quantile of those durations: the lead covers all but the slowest 5 % of exchanges (the
+    #: median alone let 2-3 % of observations miss the fresh packet on a loaded machine)
+    lead_quantile: float = 0.95
     #: s the environment busy-waits before each observation. Also added to the lead, so that the
     #: exchange is over before the environment starts spinning: on a 2-core machine a spinning
     #: environment, the loop and a protocol server otherwise compete for the CPU exactly then

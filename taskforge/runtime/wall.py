@@ -20,6 +20,7 @@ and a script using this runtime needs the usual ``if __name__ == "__main__":`` g
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import time
@@ -94,8 +95,8 @@ class WallRuntime(Runtime):
         devices: Sequence[Device],
         action_cycle: float,
         *,
-        capacity: int = 1024,
-        command_timeout: float = 1.0,
+        capacity: int | None = None,
+        command_timeout: float | None = None,
         start_timeout: float = 10.0,
         spin: float = 0.0005,
         lead_margin: float = 0.0005,
@@ -104,19 +105,24 @@ class WallRuntime(Runtime):
             raise ValueError("WallRuntime needs at least one device")
         if not action_cycle > 0:
             raise ValueError(f"action_cycle must be > 0, got {action_cycle!r}")
-        if capacity < 1 or not start_timeout > 0:
+        if (capacity is not None and capacity < 1) or not start_timeout > 0:
             raise ValueError("capacity must be >= 1 and start_timeout > 0")
         self._devices = tuple(devices)
         self.action_cycle = float(action_cycle)
-        self._capacity = int(capacity)
+        # Per device: its own buffer size and command timeout unless overridden for all.
+        self._capacities = [int(capacity or getattr(d.params, "buffer", 1024)) for d in devices]
         self._start_timeout = float(start_timeout)
         self._spin = float(spin)
-        self._options = LoopOptions(
-            command_timeout=float(command_timeout),
-            spin=float(spin),
-            lead_margin=float(lead_margin),
-            observer_spin=float(spin),  # this process spins before each observation
-        )
+        self._options = [
+            LoopOptions(
+                command_timeout=float(command_timeout or getattr(d.params, "command_timeout", 1.0)),
+                spin=float(spin),
+                lead_margin=float(lead_margin),
+                observer_spin=float(spin),  # this process spins before each observation
+            )
+            for d in devices
+        ]
+        self._rescued: set[int] = set()
         self._periods = []
         for d in self._devices:
             period = loop_period(self.action_cycle, d.rw_cycle)
@@ -148,16 +154,17 @@ class WallRuntime(Runtime):
         try:
             now = monotonic()
             layouts = []
-            for d, period in zip(self._devices, self._periods, strict=True):
-                layout = ChannelLayout(len(d.packet_fields), len(d.command_fields), self._capacity)
+            for d, period, cap in zip(self._devices, self._periods, self._capacities, strict=True):
+                layout = ChannelLayout(len(d.packet_fields), len(d.command_fields), cap)
                 ch = SharedChannel.create(layout.n_fields, layout.n_command, layout.capacity)
                 self._res.channels.append(ch)
                 ch.set_schedule(now, period)
                 layouts.append(layout)
-            for d, ch, layout in zip(self._devices, self._res.channels, layouts, strict=True):
+            for d, ch, layout, opts in zip(self._devices, self._res.channels, layouts,
+                                           self._options, strict=True):
                 p = ctx.Process(
                     target=device_process_main,
-                    args=(d, ch.name, layout, os.getpid(), self._options),
+                    args=(d, ch.name, layout, os.getpid(), opts),
                     name=f"taskforge-loop-{d.name}",
                     daemon=True,  # also stopped (SIGTERM -> safe state) if the interpreter exits
                 )
@@ -277,7 +284,28 @@ class WallRuntime(Runtime):
         if ch.state == LoopState.FAILED:  # failed just before exiting
             return self._failure(i)
         when = " during start" if starting else ""
-        return DeviceError(self.port(i), f"device loop process exited{when} (exit code {code})")
+        rescue = self._rescue(i)
+        return DeviceError(self.port(i),
+                           f"device loop process exited{when} (exit code {code}); {rescue}")
+
+    def _rescue(self, i: int) -> str:
+        """A loop that died without commanding the safe state (SIGKILL, crash): open the device
+        from this process, command its safe state and release it. Once per device."""
+        if i in self._rescued:
+            return "safe state already commanded from the env process"
+        self._rescued.add(i)
+        driver = None
+        try:
+            driver = self._devices[i].make_driver()
+            driver.open()
+            driver.send_safe()
+            return "safe state commanded from the env process"
+        except Exception as exc:  # the device may be gone with its loop
+            return f"could not command the safe state from the env process ({exc})"
+        finally:
+            if driver is not None:
+                with contextlib.suppress(Exception):
+                    driver.close()
 
     def _failure(self, i: int) -> DeviceError:
         port, message = self._res.channels[i].error()

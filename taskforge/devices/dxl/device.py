@@ -6,8 +6,11 @@ Command field: goal_current_ma.
 
 Safety filter (every read-write cycle, on both clocks, before the command reaches the servo):
 the current is clamped to ``limits.current_ma``; above ``limits.temperature_c`` the current is
-zero; outside ``limits.angle_deg`` the command is replaced by one that pushes back inside with
-``limits.push_back_ma`` unless it already pushes inward harder.
+zero; inside ``limits.angle_deg``, a horn moving toward a limit faster than it can stop before it
+(stopping distance ``v^2 / (2 brake_decel)`` plus one cycle of travel) is braked with the full
+current; outside, the command pushes back inside (with at least ``push_back_ma``, and the full
+current while the horn still moves away), toward the nearer limit around the circle, so a
+position that wrapped past +-180 deg is pushed back the short way.
 """
 
 from __future__ import annotations
@@ -40,6 +43,9 @@ class DxlLimits:
     """Above this temperature the current is zero."""
     push_back_ma: float = param(50.0, ge=0.0, le=_MAX_MA, unit="mA")
     """Current used to push back inside the angle range."""
+    brake_decel_rad_s2: float | None = param(None, gt=0.0, unit="rad/s^2")
+    """Deceleration the horn reaches when braking with ``current_ma``; default a conservative
+    0.1 rad/s^2 per mA (the MX-64 model without load reaches ~0.15). Set it for your load."""
 
 
 @dataclass(frozen=True)
@@ -97,6 +103,10 @@ class DxlMX64(Device):
         self._hi = math.radians(lim.angle_deg[1])
         self._tmax = lim.temperature_c
         self._push = min(lim.push_back_ma, lim.current_ma)
+        self._full_circle = self._hi - self._lo >= 2 * math.pi - 1e-9
+        decel = lim.brake_decel_rad_s2 or 0.1 * lim.current_ma
+        self._two_a = 2.0 * decel
+        self._rw_s = params.rw_cycle
 
     def validate(self, path: str) -> None:
         t = self.params.transport
@@ -130,12 +140,23 @@ class DxlMX64(Device):
         if packet is not None:
             if packet[6] > self._tmax:
                 return (0.0,)
-            pos = packet[1]
-            if pos < self._lo and i < self._push:
-                i = self._push
-            elif pos > self._hi and i > -self._push:
-                i = -self._push
+            if not self._full_circle:
+                i = self._guard_angle(i, packet[1], packet[2])
         return (i,)
+
+    def _guard_angle(self, i: float, pos: float, vel: float) -> float:
+        lo, hi, imax = self._lo, self._hi, self._imax
+        if lo <= pos <= hi:
+            reach = vel * vel / self._two_a + abs(vel) * self._rw_s  # to stop, with one cycle
+            if vel < 0.0 and pos - reach <= lo:
+                return imax
+            if vel > 0.0 and pos + reach >= hi:
+                return -imax
+            return i
+        # outside: back toward the nearer limit around the circle
+        if (lo - pos) % (2 * math.pi) <= (pos - hi) % (2 * math.pi):
+            return imax if vel < 0.0 else max(i, self._push)
+        return -imax if vel > 0.0 else min(i, -self._push)
 
     def make_sim(self, rng: np.random.Generator) -> SimDevice:
         return DxlSim(self.params.sim)

@@ -116,10 +116,15 @@ class DxlDriver(Driver):
             raise
 
     def _configure(self) -> None:
-        """The study's start-up sequence (each exchange retried a few times)."""
+        """The study's start-up sequence, made safe first (each exchange retried a few times).
+
+        Goal torque is zeroed before anything else, so a value left in the servo by another
+        program never drives the motor when torque-control mode comes on; Moving Speed is
+        zeroed so that wheel mode without torque control (after close) never spins the horn.
+        """
         # The Status Return Level is unknown until the block is read, so this first WRITE may go
         # unacknowledged; the block read next shows whether it took effect.
-        self._transact(self._write_frame("torque_control_mode_enable", 1), 0)
+        self._transact(self._write_frame("goal_torque", 0), 0)
         block = self._setup_exchange(self._read_frame, ct.BLOCK_LENGTH).params
         model = ct.read_field(block, "model_number")
         if model != MODEL_MX64:
@@ -127,24 +132,29 @@ class DxlDriver(Driver):
                 self.port, f"id {self.dxl_id} is model {model}, expected MX-64 ({MODEL_MX64})"
             )
         self.status_return_level = ct.read_field(block, "status_return_level")
-        if ct.read_field(block, "torque_control_mode_enable") != 1:
-            self._setup_write("torque_control_mode_enable", 1)
+        if ct.read_field(block, "moving_speed") != 0:
+            self._setup_write("moving_speed", 0)
         if self.return_delay_zero and ct.read_field(block, "return_delay_time") != 0:
             self._setup_write("return_delay_time", 0)
         for limit in ("cw_angle_limit", "ccw_angle_limit"):
             if ct.read_field(block, limit) != 0:
                 self._setup_write(limit, 0)
         self._setup_write("goal_torque", 0)
+        if ct.read_field(block, "torque_control_mode_enable") != 1:
+            self._setup_write("torque_control_mode_enable", 1)
         # The block as set up is the reference the plausibility checks compare against.
         reference = self._setup_exchange(self._read_frame, ct.BLOCK_LENGTH).params
         self._checker = BlockChecker(reference)
 
     def close(self) -> None:
-        """Zero goal torque, leave torque control mode and close the port; never raises."""
+        """Zero goal torque, leave torque-control mode, disable torque, close the port; never
+        raises. The servo is left in wheel mode with zero Moving Speed and torque off (the EEPROM
+        settings of the set-up, return delay 0 and wheel mode, are kept)."""
         if self._serial is None:
             return
         self.send_safe()
         self._quiet(lambda: self._write_field("torque_control_mode_enable", 0))
+        self._quiet(lambda: self._write_field("torque_enable", 0))
         self._close_port()
 
     def send_safe(self) -> None:

@@ -163,12 +163,13 @@ def test_open_runs_the_study_start_up_sequence(servo, make_driver):
     driver = make_driver(servo)
     driver.open()
     assert servo.received() == [
-        write("torque_control_mode_enable", 1),
+        write("goal_torque", 0),  # first: a stale goal torque never drives the motor
         READ_BLOCK,
         write("return_delay_time", 0),
         write("cw_angle_limit", 0),
         write("ccw_angle_limit", 0),
         write("goal_torque", 0),
+        write("torque_control_mode_enable", 1),
         READ_BLOCK,  # the reference block of the plausibility checks
     ]
     assert servo.get("torque_control_mode_enable") == 1
@@ -183,9 +184,10 @@ def test_open_skips_settings_already_made_and_is_idempotent(servo, make_driver):
     driver.open()
     driver.open()
     assert servo.received() == [
-        write("torque_control_mode_enable", 1),
+        write("goal_torque", 0),
         READ_BLOCK,
         write("goal_torque", 0),
+        write("torque_control_mode_enable", 1),
         READ_BLOCK,
     ]
 
@@ -343,14 +345,15 @@ def test_close_writes_zero_torque_and_leaves_torque_mode(servo, make_driver):
     driver.exchange((200.0,))
     assert servo.get("goal_torque") != 0
     driver.close()
-    assert servo.received()[-2:] == [
+    assert servo.received()[-3:] == [
         write("goal_torque", 0),
         write("torque_control_mode_enable", 0),
+        write("torque_enable", 0),
     ]
     assert servo.get("torque_control_mode_enable") == 0
     assert not driver.is_open
     driver.close()
-    assert len(servo.received()) == 11
+    assert len(servo.received()) == 13
 
 
 def test_send_safe_never_raises(servo, make_driver):

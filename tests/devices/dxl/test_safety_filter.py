@@ -186,21 +186,36 @@ def test_nan_command_never_reaches_the_model(monkeypatch):
     assert [c for c, _ in seen] == [0.0] * 4
 
 
-def test_push_back_applies_from_the_substep_after_the_crossing(monkeypatch):
-    """Driven outward past -150 deg, the command becomes +50 from the first packet outside."""
-    rt = sim_runtime(position_deg=-148)
+def test_braking_starts_before_the_limit_every_substep(monkeypatch):
+    """Driven outward at full current toward -150 deg, the filter brakes with the full current
+    from the substep at which the horn could no longer stop before the limit."""
+    rt = sim_runtime(position_deg=-120)
     seen = record(rt, monkeypatch)
     rt.send(0, (-100.0,))
     lo = math.radians(-150)
-    for _ in range(10):
+    for _ in range(50):
         rt.wait_cycle()
-    assert len(seen) == 40
-    first_out = next(k for k, (_, pos) in enumerate(seen) if pos < lo)
-    assert 0 < first_out < 40
-    assert all(c == -100.0 for c, _ in seen[:first_out])
-    # every substep, the command follows the newest packet (not one decision per action cycle)
-    assert [c for c, _ in seen] == [50.0 if pos < lo else -100.0 for _, pos in seen]
-    assert min(pos for _, pos in seen) > math.radians(-165)
+    first_brake = next(k for k, (c, _) in enumerate(seen) if c != -100.0)
+    assert seen[first_brake][0] == 100.0
+    assert seen[first_brake][1] > lo  # braking began inside the range
+    assert min(pos for _, pos in seen) > lo - math.radians(2)
+
+
+@pytest.mark.parametrize("action", [-1.0, 1.0], ids=["down", "up"])
+def test_saturating_actions_never_leave_the_range_nor_wrap(action):
+    env = TimedEnv(compose_task(copy.deepcopy(BASE)))
+    try:
+        env.reset(seed=0)
+        positions = []
+        for _ in range(300):
+            obs, _, term, trunc, _ = env.step([action])
+            positions.append(obs[0])
+            if term or trunc:
+                env.reset()
+        assert min(positions) > math.radians(-152)
+        assert max(positions) < math.radians(2)
+    finally:
+        env.close()
 
 
 def test_env_actions_are_filtered_every_substep(monkeypatch):
