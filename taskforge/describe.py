@@ -40,7 +40,7 @@ def describe_task(task: Task) -> str:
         lines.append(f"  {r.name}: {r.type} weight {_num(r.weight)} ({_params(r.term)})")
     lines.append("terminations:")
     for term in task.terminations:
-        kind = "truncates" if term.truncates else ("stops the run" if term.fatal else "ends")
+        kind = "stops the run" if term.fatal else ("truncates" if term.truncates else "ends")
         lines.append(f"  {term.type_name} [{kind}] ({_params(term)})")
     lines.append("targets:")
     for name, target in task.targets.items():

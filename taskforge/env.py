@@ -27,7 +27,7 @@ import gymnasium as gym
 import numpy as np
 
 from taskforge.compose import Task
-from taskforge.errors import RunStopped
+from taskforge.errors import ConfigError, RunStopped
 from taskforge.parts import ResetContext, StepState
 from taskforge.runtime.base import Runtime
 
@@ -103,10 +103,12 @@ class TimedEnv(gym.Env):
         for target in self.task.targets.values():
             target.draw(self.np_random)
         self._hold_all(self._holds)
+        reset_end = rt.now()
         rt.rephase()
         rt.wait_cycle()  # the first observation: packets newer than the reset's end
+        rt.wait_fresh(reset_end)  # (a device that failed reads during that cycle: wait more)
         rt.check()
-        st.step, st.t, st.now = 0, 0.0, rt.now()
+        st.step, st.t, st.now, st.reset_end = 0, 0.0, rt.now(), reset_end
         st.capture()
         st.action, st.prev_action, st.outcome = list(self._zero), list(self._zero), {}
         for part in (*self.task.observations, *(r.term for r in self.task.rewards),
@@ -145,7 +147,7 @@ class TimedEnv(gym.Env):
             why = term.check(st)
             if why is not None:
                 if term.fatal:
-                    self._finish(True, False)
+                    self._finish(not term.truncates, term.truncates)
                     self._hold_all(self._safes)
                     raise RunStopped(why)
                 reason = reason or why
@@ -213,6 +215,7 @@ def make_runtime(task: Task, clock: str, *, seed: int, stack: contextlib.ExitSta
     driver runs end to end.
     """
     devices = list(task.devices.values())
+    check_transports(task, clock)
     if clock == "sim":
         from taskforge.runtime.sim import SimRuntime
 
@@ -223,3 +226,14 @@ def make_runtime(task: Task, clock: str, *, seed: int, stack: contextlib.ExitSta
     runtime = WallRuntime(served, task.timing.action_cycle)
     stack.callback(runtime.close)
     return runtime
+
+
+def check_transports(task: Task, clock: str) -> None:
+    """Refuse a real transport on the simulated clock (it would silently simulate instead)."""
+    if clock != "sim":
+        return
+    for name, dev in task.devices.items():
+        if not dev.is_sim:
+            raise ConfigError(f"task.devices.{name}.transport",
+                              "'sim' on the simulated clock (add clock=wall to use a real port)",
+                              dev.transport)

@@ -56,6 +56,7 @@ class StepState:
     step: int = 0  #: steps taken in this episode
     t: float = 0.0  #: episode time in seconds (step x action cycle)
     now: float = 0.0  #: runtime clock time of the observation
+    reset_end: float = 0.0  #: runtime clock time at which this episode's reset ended
     outcome: dict[str, bool] = field(default_factory=dict)  #: flags terms set for the episode
     #: the newest packet of each device, taken once per step so every term sees the same one
     latest: list = field(default_factory=list)
@@ -151,7 +152,7 @@ class TerminationTerm(_Part):
     """Ends an episode: ``check`` returns a reason, or None to go on."""
 
     #: True: the end is a truncation (time limit), not a terminal state of the MDP.
-    truncates: ClassVar[bool] = False
+    truncates: bool = False
     #: True: the run stops (RunStopped) instead of only the episode (fail loudly).
     fatal: bool = False
 

@@ -23,7 +23,7 @@ import numpy as np
 from taskforge.agents.base import Agent, AgentSpec
 from taskforge.compose import Task, compose_task
 from taskforge.config import RunParams, run_params
-from taskforge.env import TimedEnv
+from taskforge.env import TimedEnv, check_transports
 from taskforge.params import build_params
 from taskforge.registry import REGISTRY
 
@@ -52,6 +52,7 @@ def prepare(cfg) -> Prepared:
 
     params = run_params(cfg)
     task = compose_task(cfg.task)
+    check_transports(task, params.clock)
     agent_cfg = OmegaConf.to_container(cfg.agent, resolve=True)
     agent_type = agent_cfg.pop("type", None)
     if agent_type is None:

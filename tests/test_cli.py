@@ -142,7 +142,7 @@ def test_check_tracker_actions_rewards_resets(tracker_output):
     assert re.search(r"^  distance: abs_distance weight -1 \(device=dxl, target=goal, "
                      r"field=position_rad, component=0\)$", out, re.M)
     terms = re.findall(r"^  (\w+) \[(\w[\w ]*)\] \(", out, re.M)
-    assert terms == [("time_limit", "truncates"), ("device_limit", "ends")]
+    assert terms == [("time_limit", "truncates"), ("device_limit", "truncates")]
     steps = re.findall(r"^  (\d+)\. (\w+)( when .*?)? \((.*)\)$", out, re.M)
     assert [(n, t) for n, t, _, _ in steps] == [("1", "wait_cool"), ("2", "move_to")]
     assert "device=dxl, below_c=50.0" in steps[0][3]

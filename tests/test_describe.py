@@ -106,7 +106,7 @@ def test_describe_reacher_text():
         "  distance: abs_distance weight -1 (device=dxl, target=goal, field=position_rad, "
         "component=0)",
         "  time_limit [truncates] (steps=None)",
-        "  device_limit [ends] (device=dxl, field=temperature_c, above=60.0",
+        "  device_limit [truncates] (device=dxl, field=temperature_c, above=60.0",
         "  goal: uniform_angle (low_deg=-150.0, high_deg=0.0)",
         "  1. wait_cool (device=dxl, below_c=50.0",
         "  2. move_to (device=dxl, position_deg=-75.0",

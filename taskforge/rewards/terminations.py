@@ -37,6 +37,8 @@ class DeviceLimitParams:
     above: float | None = param(None, doc="end the episode when the field exceeds this")
     below: float | None = param(None, doc="end the episode when the field falls below this")
     fatal: bool = param(False, doc="stop the whole run instead of only the episode")
+    truncate: bool = param(True, doc="report the end as a truncation (a safety stop is not a "
+                                     "terminal state of the task), not a termination")
 
 
 @register("termination", "device_limit")
@@ -59,6 +61,7 @@ class DeviceLimit(TerminationTerm):
         self._above = float("inf") if params.above is None else params.above
         self._below = float("-inf") if params.below is None else params.below
         self.fatal = params.fatal
+        self.truncates = params.truncate
 
     def check(self, state: StepState) -> str | None:
         value = state.latest[self._dev][self._idx]

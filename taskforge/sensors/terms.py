@@ -118,8 +118,8 @@ class WindowMeanParams(FieldParams):
 
 @register("observation", "window_mean")
 class WindowMean(_FieldTerm):
-    """Mean of a packet field over the newest ``window`` packets (fewer right after start),
-    times ``scale``."""
+    """Mean of a packet field over the newest ``window`` packets received since the episode's
+    reset ended (fewer right after a reset), times ``scale``."""
 
     Params = WindowMeanParams
 
@@ -130,6 +130,7 @@ class WindowMean(_FieldTerm):
         self.names = (self.label,)
 
     def compute(self, state: StepState) -> tuple[float, ...]:
-        packets = state.buffers[self._dev].window(self.params.window)
-        i = self._idx
-        return (sum(p[i] for p in packets) / len(packets) * self._scale,)
+        since, i = state.reset_end, self._idx
+        values = [p[i] for p in state.buffers[self._dev].window(self.params.window)
+                  if p[0] > since] or [state.latest[self._dev][i]]
+        return (sum(values) / len(values) * self._scale,)

@@ -205,7 +205,7 @@ WHEN_TASK = {
     "terminations": [
         {"type": "time_limit", "steps": 10},
         {"type": "device_limit", "device": "dxl", "field": "position_rad",
-         "below": math.radians(-135)},
+         "below": math.radians(-135), "truncate": False},
     ],
 }
 

@@ -118,7 +118,7 @@ def test_device_limit_reason(field, limits, value, reason):
     task = compose_task(config([{"type": "device_limit", "device": "dxl", "field": field,
                                  **limits}]))
     (term,) = task.terminations
-    assert not term.truncates and not term.fatal
+    assert term.truncates and not term.fatal  # a safety stop is a truncation by default
     assert term.check(state(task, packet(0.01, **{field: value}))) == reason
 
 
@@ -140,12 +140,12 @@ def test_device_limit_ends_the_episode_from_the_env(fatal):
                 env.step([1.0])
         else:
             _, _, term, trunc, info = env.step([1.0])
-            assert (term, trunc, info["reason"]) == (True, False, reason)
+            assert (term, trunc, info["reason"]) == (False, True, reason)
         # the device is left at its safe command, and the episode is over
         assert env.runtime._commands[0] == DxlMX64.safe_command(task.devices["dxl"]) == (0.0,)
         with pytest.raises(RuntimeError, match=r"call reset\(\) first"):
             env.step([1.0])
-        assert env._last["terminated"] is True
+        assert env._last["truncated"] is True
     finally:
         env.close()
 
@@ -246,7 +246,7 @@ def test_hot_servo_ends_the_episode_and_the_filter_zeros_the_current(monkeypatch
         assert seen and all(c == 4000.0 for c, _ in seen)
         env.runtime._sims[0].model.temperature_c = 62.2
         _, _, term, trunc, info = env.step([1.0])
-        assert (term, trunc) == (True, False)
+        assert (term, trunc) == (False, True)
         assert info["reason"] == "dxl.temperature_c = 62 above the limit 60"
         # from the first packet that reports the heat on, the model gets no current
         hot = [(c, temp) for c, temp in seen if temp > 60]

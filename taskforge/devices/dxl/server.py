@@ -253,6 +253,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--overheat", action="store_true", help="force the overheating condition")
     p.add_argument("--log", default=None, help="append 't_s,goal_ma' per Goal Torque write")
     p.add_argument("--duration", type=float, default=None, help="stop after S seconds")
+    p.add_argument("--exit-with-parent", action="store_true",
+                   help="stop when the process that started this one exits")
     return p
 
 
@@ -289,11 +291,14 @@ def main(argv: list[str] | None = None) -> int:
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, lambda signum, _frame: stopped.append(signum))
+    parent = os.getppid()
     try:
         print(server.start(), flush=True)
         end = math.inf if args.duration is None else time.monotonic() + args.duration
         while not stopped and (left := end - time.monotonic()) > 0:
             time.sleep(min(0.05, left))
+            if args.exit_with_parent and os.getppid() != parent:
+                break  # the process that started us is gone (e.g. a SIGKILLed env)
     finally:
         server.stop()
         for sig, handler in previous.items():
@@ -320,7 +325,7 @@ def serve_subprocess(
     env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
     with tempfile.TemporaryFile() as err:
         proc = subprocess.Popen(
-            [sys.executable, "-m", MODULE, *args],
+            [sys.executable, "-m", MODULE, "--exit-with-parent", *args],
             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=err, env=env,
         )  # fmt: skip
         try:
