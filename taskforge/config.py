@@ -60,6 +60,9 @@ def normalize_overrides(overrides: Sequence[str]) -> list[str]:
     """
     out = []
     for item in overrides:
+        key, eq, value = item.partition("=")
+        if eq:  # list indices as in error messages, task.observations[0].type, are .0. to Hydra
+            item = re.sub(r"\[(\d+)\]", r".\1", key) + eq + value
         if re.match(r"(task|agent)\.[^=]+=", item):
             item = "++" + item
         out.append(item)
@@ -100,6 +103,10 @@ def _hydra_error(exc: Exception) -> ConfigError:
         r"Could not override '([^']+)'", text)
     if m:
         key = m.group(1)
+    m = re.search(r"Error merging override \+*([^=\s]+)=", text)
+    if m:  # e.g. an index past the end of a list
+        key = re.sub(r"\.(\d+)(?=\.|$)", r"[\1]", m.group(1))
+        return ConfigError(key, "a key or list index that exists in the task", hint=text)
     return ConfigError(str(key), "a valid override", hint=text)
 
 

@@ -136,30 +136,37 @@ def execute(prep: Prepared, run_dir: Path) -> dict:
     handler = logging.FileHandler(run_dir / "run.log")
     log.addHandler(handler)
     timing = _Timing(prep.task.timing.action_cycle)
+    returns: list[float] = []
+    outcome = "completed"
     try:
         agent = prep.agent_cls(prep.agent_params, agent_spec(env), seed=p.seed)
-        returns = _loop(env, agent, p, run_dir, timing)
+        _loop(env, agent, p, run_dir, timing, returns)
+    except BaseException as exc:  # the figures of a failed run matter most: write them too
+        outcome = f"stopped: {type(exc).__name__}: {exc}"
+        log.error("run %s", outcome)
+        raise
     finally:
         env.close()
+        summary = timing.summary()
+        summary["outcome"] = outcome
+        summary["devices"] = _telemetry(env)
+        (run_dir / "timing.json").write_text(json.dumps(summary, indent=2))
         log.removeHandler(handler)
         handler.close()
-    summary = timing.summary()
-    summary["devices"] = _telemetry(env)
-    (run_dir / "timing.json").write_text(json.dumps(summary, indent=2))
     mean = float(np.mean(returns)) if returns else None
     return {"episodes": len(returns), "mean_return": mean, "timing": summary}
 
 
-def _loop(env: TimedEnv, agent: Agent, p: RunParams, run_dir: Path,
-          timing: _Timing) -> list[float]:
-    """Run ``p.steps`` steps; write one row per finished episode; return the returns."""
+def _loop(env: TimedEnv, agent: Agent, p: RunParams, run_dir: Path, timing: _Timing,
+          returns: list[float]) -> None:
+    """Run ``p.steps`` steps; write one row per finished episode; append its return."""
     bar = _progress(p)
     t_start = time.monotonic()
     with (run_dir / "episodes.csv").open("w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=EPISODE_COLUMNS)
         writer.writeheader()
         fh.flush()
-        steps, episode, returns = 0, 0, []
+        steps, episode = 0, 0
         obs, info = env.reset(seed=p.seed)
         t_clock = env.runtime.now()
         _log_resets(info)
@@ -197,7 +204,6 @@ def _loop(env: TimedEnv, agent: Agent, p: RunParams, run_dir: Path,
                 agent.reset(obs, info)
         bar.update(ep_len)
         bar.close()
-    return returns
 
 
 def _log_resets(info: dict) -> None:

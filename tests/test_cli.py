@@ -110,7 +110,8 @@ def test_check_tracker_succeeds(tracker_output):
 def test_check_tracker_timing_and_devices(tracker_output):
     out = tracker_output[1]
     assert "timing: action cycle 40 ms, episode 4 s (100 steps), reward scale 1" in out
-    dev = re.search(r"^  dxl: dxl_mx64 id 1 on sim, rw cycle 10 ms, .*$", out, re.M)
+    dev = re.search(r"^  dxl: dxl_mx64 id 1 on sim at 1000000 baud, rw cycle 10 ms, .*$", out,
+                    re.M)
     assert dev, out
     assert "|current| <= 50 mA" in dev.group(0)
     assert "angle [-90.0, 90.0] deg" in dev.group(0)

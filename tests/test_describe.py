@@ -68,7 +68,8 @@ def test_describe_mentions_every_part(make):
     for name, dev in task.devices.items():
         cycles = round(t.action_cycle / dev.rw_cycle)
         (line,) = [ln for ln in lines if ln.startswith(f"  {name}: dxl_mx64 ")]
-        assert f"id {dev.params.id} on sim, rw cycle {dev.rw_cycle * 1e3:g} ms" in line
+        assert f"id {dev.params.id} on sim at 1000000 baud, rw cycle {dev.rw_cycle * 1e3:g} ms" \
+            in line
         assert f"|current| <= {dev.params.limits.current_ma:g} mA" in line
         assert f"{cycles} read-write cycles per action cycle" in line
         assert f"command timeout {dev.params.command_timeout:g} s" in line
@@ -96,8 +97,10 @@ def test_describe_reacher_text():
     for fragment in [
         "DXL-Reacher  (gymnasium id taskforge/DXL-Reacher-v0)",
         "timing: action cycle 40 ms, episode 2 s (50 steps), reward scale 1",
-        "  dxl: dxl_mx64 id 1 on sim, rw cycle 10 ms, |current| <= 100 mA, angle [-150.0, 0.0] "
-        "deg, temperature < 60 C; 4 read-write cycles per action cycle, command timeout 1 s",
+        "  dxl: dxl_mx64 id 1 on sim at 1000000 baud, rw cycle 10 ms, status timeout 5 ms, "
+        "DeviceError after 25 failed cycles, buffer 1024 packets; limits: |current| <= 100 mA, "
+        "angle [-150.0, 0.0] deg (push back 50 mA, braking at 10 rad/s^2), temperature <= 60 C; "
+        "4 read-write cycles per action cycle, command timeout 1 s",
         "  [0] dxl.goal_current_ma: [-100, 100]",
         "observations (4 values):",
         "  [0:1] dxl.position_rad (joint_position) bounds [-3.14159, 3.14159]",
@@ -118,10 +121,11 @@ def test_describe_two_devices_and_conditions():
     text = describe_task(compose_task(two_device_config()))
     for fragment in [
         "timing: action cycle 80 ms, episode 2 s (25 steps), reward scale 2",
-        "  dxl: dxl_mx64 id 1 on sim, rw cycle 10 ms",
+        "  dxl: dxl_mx64 id 1 on sim at 1000000 baud, rw cycle 10 ms",
         "; 8 read-write cycles per action cycle, command timeout 1 s",
-        "  wrist: dxl_mx64 id 7 on sim, rw cycle 20 ms, |current| <= 50 mA, angle [-90.0, 90.0] "
-        "deg, temperature < 55 C; 4 read-write cycles per action cycle, command timeout 2.5 s",
+        "  wrist: dxl_mx64 id 7 on sim at 1000000 baud, rw cycle 20 ms",
+        "limits: |current| <= 50 mA, angle [-90.0, 90.0] deg",
+        "temperature <= 55 C; 4 read-write cycles per action cycle, command timeout 2.5 s",
         "  [1] wrist.goal_current_ma: [-40, 25]",
         "observations (6 values):",
         "  [2:3] wrist.position_rad (joint_position)",

@@ -68,6 +68,10 @@ class DxlParams(DeviceParams):
     """Serial baud rate (the study ran 1,000,000)."""
     status_timeout: float = param(0.005, gt=0.0, le=1.0, unit="s")
     """How long to wait for a status packet."""
+    check_constant_registers: bool = param(True)
+    """Refuse a status packet whose registers that nothing writes (gains, goal position,
+    unused addresses...) differ from the block read at set-up: catches corruption the 1-byte
+    checksum misses. Turn off for a firmware that changes them by itself."""
     max_failures: int = param(25, ge=1, le=10_000)
     """Consecutive failed cycles before a DeviceError (25 x 10 ms: a line that loses half its
     packets, as with 1 % corrupted bytes, still runs; a silent servo fails in 0.25 s)."""
@@ -166,7 +170,8 @@ class DxlMX64(Device):
 
         p = self.params
         return DxlDriver(p.transport[len(SERIAL_PREFIX):], dxl_id=p.id, baud=p.baud,
-                         timeout_s=p.status_timeout, max_failures=p.max_failures)
+                         timeout_s=p.status_timeout, max_failures=p.max_failures,
+                         check_constant_registers=p.check_constant_registers)
 
     @contextlib.contextmanager
     def serve(self) -> Iterator[DxlMX64]:
@@ -182,10 +187,14 @@ class DxlMX64(Device):
             yield DxlMX64(params, name=self.name)
 
     def describe(self) -> str:
-        lim = self.params.limits
-        return (f"{self.name}: dxl_mx64 id {self.params.id} on {self.transport}, rw cycle "
-                f"{self.rw_cycle * 1000:g} ms, |current| <= {lim.current_ma:g} mA, angle "
-                f"{list(lim.angle_deg)} deg, temperature < {lim.temperature_c:g} C")
+        p, lim = self.params, self.params.limits
+        brake = lim.brake_decel_rad_s2 or 0.1 * lim.current_ma
+        return (f"{self.name}: dxl_mx64 id {p.id} on {self.transport} at {p.baud} baud, rw cycle "
+                f"{self.rw_cycle * 1000:g} ms, status timeout {p.status_timeout * 1000:g} ms, "
+                f"DeviceError after {p.max_failures} failed cycles, buffer {p.buffer} packets; "
+                f"limits: |current| <= {lim.current_ma:g} mA, angle {list(lim.angle_deg)} deg "
+                f"(push back {lim.push_back_ma:g} mA, braking at {brake:g} rad/s^2), "
+                f"temperature <= {lim.temperature_c:g} C")
 
 
 class DxlSim(SimDevice):
@@ -204,7 +213,7 @@ class DxlSim(SimDevice):
 
     def sense(self) -> tuple[float, ...]:
         m = self.model
-        temp = float(int(m.temperature_c))
+        temp = float(min(255, max(0, round(m.temperature_c))))  # as the firmware model reports
         error = float(units_error(temp, self.temperature_limit_c))
         if error and m.torque_enabled:
             m.torque_enabled = False  # the firmware's overheating shutdown

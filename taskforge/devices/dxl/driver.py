@@ -62,6 +62,7 @@ class DxlDriver(Driver):
         max_failures: int = 10,
         return_delay_zero: bool = True,
         safe_after: int = 3,
+        check_constant_registers: bool = True,
     ):
         if not 0 <= dxl_id <= p1.MAX_ID:
             raise ValueError(f"dxl_id must be 0..{p1.MAX_ID}, got {dxl_id}")
@@ -73,6 +74,7 @@ class DxlDriver(Driver):
         self.timeout_s = timeout_s
         self.max_failures = max_failures
         self.safe_after = safe_after
+        self.check_constant_registers = check_constant_registers
         self.return_delay_zero = return_delay_zero
         self.stats: dict[str, int] = dict.fromkeys(STAT_KEYS, 0)
         self.status_return_level = 2
@@ -144,7 +146,7 @@ class DxlDriver(Driver):
             self._setup_write("torque_control_mode_enable", 1)
         # The block as set up is the reference the plausibility checks compare against.
         reference = self._setup_exchange(self._read_frame, ct.BLOCK_LENGTH).params
-        self._checker = BlockChecker(reference)
+        self._checker = BlockChecker(reference, constant=self.check_constant_registers)
 
     def close(self) -> None:
         """Zero goal torque, leave torque-control mode, disable torque, close the port; never

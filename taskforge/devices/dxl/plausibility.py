@@ -50,10 +50,10 @@ _MARGIN_DV = 5  # 0.5 V in Present Voltage units
 class BlockChecker:
     """Checks successive blocks of one servo (stateful only for the rate limits)."""
 
-    def __init__(self, reference: bytes):
+    def __init__(self, reference: bytes, *, constant: bool = True):
         if len(reference) < ct.BLOCK_LENGTH:
             raise ValueError(f"reference block has {len(reference)} bytes, need {ct.BLOCK_LENGTH}")
-        self._constant = bytes(reference[a] for a in CONSTANT)
+        self._constant = bytes(reference[a] for a in CONSTANT) if constant else None
         self._last: tuple[float, int, int] | None = None  # (t, position, temperature)
         self._volts = reference[42]
         self._torque_limit = ct.read_field(reference, "torque_limit")
@@ -71,7 +71,7 @@ class BlockChecker:
         previous, self._volts = self._volts, block[42]
         if abs(block[42] - previous) > MAX_VOLTAGE_STEP:
             return f"voltage jumped from {previous / 10:g} to {block[42] / 10:g} V"
-        if bytes(block[a] for a in CONSTANT) != self._constant:
+        if self._constant is not None and bytes(block[a] for a in CONSTANT) != self._constant:
             return "a register that nothing writes differs from the set-up block"
         if block[70] != 1:
             return "torque control mode is no longer enabled"
