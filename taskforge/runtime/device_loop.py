@@ -144,6 +144,7 @@ class _Loop:
     def run(self) -> int:
         ch = self.ch
         ch.pid = os.getpid()
+        _realtime_priority()
         try:
             self.driver = self.device.make_driver()
             self._learn_port()
@@ -302,3 +303,14 @@ class _Loop:
                 continue
             sleep_until(deadline, spin)
             return None
+
+
+def _realtime_priority(priority: int = 10) -> bool:
+    """Run this loop under SCHED_FIFO when the OS allows it (root or CAP_SYS_NICE, Linux), as
+    real-time robot stacks do: a busy machine then cannot delay the read-write cycle. Without
+    the permission the loop runs at normal priority; nothing else changes."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return True
+    except (AttributeError, OSError):
+        return False

@@ -98,7 +98,7 @@ class WallRuntime(Runtime):
         capacity: int | None = None,
         command_timeout: float | None = None,
         start_timeout: float = 10.0,
-        spin: float = 0.0005,
+        spin: float = 0.001,
         lead_margin: float = 0.0005,
     ):
         if not devices:
@@ -240,10 +240,15 @@ class WallRuntime(Runtime):
                 self.check()
                 now = monotonic()
             obs = sleep_until(boundary, self._spin)
-            lateness, missed = 0.0, 0
-            self._k += 1
+            # Preempted while sleeping: the observation itself is late (reported, not hidden).
+            lateness, missed = obs - boundary, 0
             prev = self._last_obs
-            self._last_obs = obs
+            if lateness >= a:  # a whole cycle lost: start a fresh schedule, as for a late caller
+                missed = int(lateness // a)
+                self._rephase_at(obs)
+            else:
+                self._k += 1
+                self._last_obs = obs
         else:
             lateness = now - boundary
             missed = int(lateness // a) + 1
