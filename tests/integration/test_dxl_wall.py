@@ -481,3 +481,25 @@ def test_first_observation_is_newer_than_the_reset():
                 env.step(rng.uniform(-1.0, 1.0, 1))
     finally:
         env.close()
+
+
+def test_device_loop_killed_the_env_commands_zero_current(tmp_path):
+    """A device loop that dies without its safe command (SIGKILL): the env process opens the
+    port itself and writes zero current before reporting the DeviceError."""
+    log = tmp_path / "server.csv"
+    with serve_subprocess(["--log", str(log), "--position-deg", "-75"]) as (path, _proc):
+        env = TimedEnv(wire_task(path), clock="wall")
+        try:
+            env.reset(seed=0)
+            for _ in range(10):
+                env.step([HOLD])
+            assert read_log(log)[-1][1] != 0.0
+            (loop,) = env.runtime.pids
+            os.kill(loop, signal.SIGKILL)
+            killed = monotonic()
+            with pytest.raises(DeviceError, match="safe state commanded from the env process"):
+                while monotonic() < killed + 5.0:  # bounded
+                    env.step([HOLD])
+            assert wait_for(lambda: read_log(log)[-1][1] == 0.0, timeout=2.0)
+        finally:
+            env.close()
