@@ -175,8 +175,7 @@ class DxlDriver(Driver):
         """
         ser = self._require_open()
         try:
-            if self._unacked:  # a late acknowledgement of the blind safe write
-                self._unacked = False
+            if ser.in_waiting:  # a late reply to an earlier cycle must not pass for this one
                 self._resync()
             status, cause = self._transact(self._read_frame, ct.BLOCK_LENGTH)
             if status is None:
@@ -279,6 +278,15 @@ class DxlDriver(Driver):
                 return None, "checksum error"
             self.stats["timeouts"] += 1
             return None, "timeout"
+        if self._unacked and n_params and _is_ack(packets[0], self.dxl_id):
+            # the late acknowledgement of a blind safe write: skip it, read on for ours
+            self._unacked = False
+            packets = packets[1:] or self._read_packets(
+                ser, 4 + p1.MIN_LEN + n_params, reader.checksum_errors)
+            if not packets:
+                self.stats["timeouts"] += 1
+                return None, "timeout"
+        self._unacked = False
         status = packets[0]
         if len(packets) > 1 or status.id != self.dxl_id or len(status.params) != n_params:
             self.stats["bad_replies"] += 1
@@ -335,6 +343,10 @@ class DxlDriver(Driver):
         if ser is not None:
             with contextlib.suppress(Exception):
                 ser.close()
+
+
+def _is_ack(status: p1.StatusPacket, dxl_id: int) -> bool:
+    return status.id == dxl_id and not status.params
 
 
 def _fields(status: p1.StatusPacket) -> tuple[float, ...]:

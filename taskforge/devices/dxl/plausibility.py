@@ -13,7 +13,7 @@ check against (pure functions, no I/O):
 * every register must be within its encoding's range (Present Speed and Load use 11 bits,
   Present Position 12, Moving and Registered are 0 or 1);
 * position may not jump faster than the servo can move, nor the temperature by more than a few
-  degrees between two packets;
+  degrees between two packets; a fast speed must point the way the position moved;
 * the status error byte must fit a valid READ (no range, checksum or instruction error, bit 7
   clear) and the state (overheating and input-voltage bits against the temperature and the
   voltage, with a margin so a real servo at its limit is never refused).
@@ -26,6 +26,7 @@ change by that much (low bits of position, speed, load, current, voltage). The f
 from __future__ import annotations
 
 from taskforge.devices.dxl import control_table as ct
+from taskforge.devices.dxl import units
 
 EEPROM_END = 24  #: addresses 0..23
 #: Addresses that may change between two blocks: torque enable and LED (the firmware's alarm
@@ -38,6 +39,11 @@ CONSTANT = tuple(a for a in range(ct.BLOCK_LENGTH) if a not in VARYING)
 MAX_TICKS_PER_S = 15.0 * 4096 / (2 * 3.141592653589793)
 MAX_TICK_SLACK = 8
 MAX_TEMPERATURE_STEP_C = 3
+#: A speed above this (rad/s) must have the sign of a position change of at least
+#: MIN_SIGNED_TICKS since the previous block: reversing from -1 to +1 rad/s within one 10 ms
+#: cycle takes 200 rad/s^2, far beyond the currents of the tasks (a flipped direction bit).
+MIN_SIGNED_SPEED = 1.0
+MIN_SIGNED_TICKS = 3
 #: Present Voltage change allowed between two received blocks (0.1 V units). Compared with the
 #: previous block received, accepted or not, so a real step in the supply costs one packet.
 MAX_VOLTAGE_STEP = 3
@@ -90,10 +96,13 @@ class BlockChecker:
         temp = ct.read_field(block, "present_temperature")
         if self._last is not None:
             t0, pos0, temp0 = self._last
-            step = abs(pos - pos0)
-            step = min(step, 4096 - step)  # the position wraps in wheel mode
+            delta = (pos - pos0 + 2048) % 4096 - 2048  # signed; the position wraps in wheel mode
+            step = abs(delta)
             if step > MAX_TICKS_PER_S * max(0.0, t - t0) + MAX_TICK_SLACK:
                 return f"position jumped {step} ticks in {1e3 * (t - t0):.1f} ms"
+            speed = units.speed_to_rad_s(ct.read_field(block, "present_speed"))
+            if abs(speed) > MIN_SIGNED_SPEED and step >= MIN_SIGNED_TICKS and delta * speed < 0:
+                return f"speed {speed:+.2f} rad/s against the motion ({delta:+d} ticks)"
             if abs(temp - temp0) > MAX_TEMPERATURE_STEP_C:
                 return f"temperature jumped from {temp0} to {temp} C"
         self._last = (t, pos, temp)

@@ -66,3 +66,12 @@ def test_real_motion_and_wrap_are_plausible():
     for pos in (4080, 4095, 10, 40, 70):  # ~30 ticks per 10 ms, across the wrap
         assert checker.check(bytes(block(present_position=pos)), t) is None
         t += 0.010
+
+
+def test_a_flipped_speed_direction_bit_is_refused():
+    checker = BlockChecker(block(present_position=2000, present_speed=150))
+    assert checker.check(bytes(block(present_position=2000, present_speed=150)), 0.0) is None
+    moving_up = block(present_position=2012, present_speed=150)  # +12 ticks, +1.8 rad/s
+    assert checker.check(bytes(moving_up), 0.010) is None
+    flipped = block(present_position=2024, present_speed=150 | 1024)  # direction bit flipped
+    assert "against the motion" in checker.check(bytes(flipped), 0.020)
