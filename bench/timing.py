@@ -13,6 +13,9 @@ the env keeps the fixed-phase 40 ms schedule. Prints:
 Episode resets are excluded from the cycle statistics (the reset procedure runs between
 episodes; its first cycle starts a fresh schedule), unless ``--episode`` makes episodes long.
 
+The device loops take SCHED_FIFO priority when permitted; the env process keeps its own: run
+``chrt -f 5 python bench/timing.py`` to measure a real-time env (the figure a robot should see).
+
 Usage: python bench/timing.py [--steps 1500] [--task dxl_reacher]
 """
 
