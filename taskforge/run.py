@@ -149,7 +149,7 @@ def execute(prep: Prepared, run_dir: Path) -> dict:
         env.close()
         summary = timing.summary()
         summary["outcome"] = outcome
-        summary["devices"] = _telemetry(env)
+        summary["devices"] = dict(env.last_telemetry)
         (run_dir / "timing.json").write_text(json.dumps(summary, indent=2))
         log.removeHandler(handler)
         handler.close()
@@ -216,10 +216,6 @@ def _progress(p: RunParams):
 
     return tqdm(total=p.steps, unit="step", disable=not p.progress, dynamic_ncols=True,
                 mininterval=0.5)
-
-
-def _telemetry(env: TimedEnv) -> dict:
-    return dict(env.last_telemetry)
 
 
 def _write_config(config: dict, path: Path) -> None:

@@ -214,7 +214,8 @@ class DxlSim(SimDevice):
     def sense(self) -> tuple[float, ...]:
         m = self.model
         temp = float(min(255, max(0, round(m.temperature_c))))  # as the firmware model reports
-        error = float(units_error(temp, self.temperature_limit_c))
+        # the status error byte the firmware would report (its overheating bit only, here)
+        error = 4.0 if temp > self.temperature_limit_c else 0.0  # protocol.ERR_OVERHEATING
         if error and m.torque_enabled:
             m.torque_enabled = False  # the firmware's overheating shutdown
         return (
@@ -226,8 +227,3 @@ class DxlSim(SimDevice):
             temp,
             error,
         )
-
-
-def units_error(temperature_c: float, limit_c: float) -> int:
-    """The status error byte the firmware would report (overheating bit only, here)."""
-    return 0x04 if temperature_c > limit_c else 0
