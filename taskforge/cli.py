@@ -65,6 +65,8 @@ def cmd_run(args: list[str]) -> int:
     from taskforge.config import load_config
     from taskforge.run import prepare
 
+    if any(a.startswith("resume=") for a in args):
+        return _resume(args)
     multirun = any(a in ("-m", "--multirun") for a in args)
     if not multirun:
         prepare(load_config(_overrides(args)))  # exit 2 before Hydra starts anything
@@ -72,6 +74,25 @@ def cmd_run(args: list[str]) -> int:
     from taskforge.hydra_app import launch
 
     return launch(normalize_overrides(args))
+
+
+def _resume(args: list[str]) -> int:
+    """``taskforge run resume=DIR [steps=N ...]``: continue a run in its own directory (no
+    Hydra output directory: the run's files are the ones continued)."""
+    from pathlib import Path
+
+    from taskforge.hydra_app import report_end
+    from taskforge.run import execute, prepare, resume_config
+
+    target = next(a for a in args if a.startswith("resume=")).partition("=")[2]
+    run_dir = Path(target)
+    cfg, choices = resume_config(run_dir, _overrides(args))
+    prep = prepare(cfg, choices=choices)
+    try:
+        report_end(execute(prep, run_dir, resume=True))
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    return 0
 
 
 def _overrides(args: list[str]) -> list[str]:

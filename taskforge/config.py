@@ -24,9 +24,16 @@ class RunParams:
     """The run-level keys of the root config."""
 
     clock: Literal["sim", "wall"] = param("sim")
-    steps: int = param(5000, ge=1, doc="environment steps of the run")
+    steps: int = param(5000, ge=1, doc="environment steps; the run ends at the first episode "
+                       "end from there (no partial episode)")
     seed: int = param(0, ge=0, le=2**31 - 1)
     progress: bool = param(True)
+    checkpoint_every: int = param(5000, ge=1, doc="steps between checkpoints (each taken at "
+                                  "the first episode end after a multiple)")
+    keep_checkpoints: int = param(2, ge=1, doc="newest checkpoints kept")
+    tensorboard: bool = param(True, doc="write TensorBoard events under tb/")
+    resume: str | None = param(None, doc="a run directory to continue (taskforge run "
+                               "resume=DIR)")
 
 
 @contextlib.contextmanager
@@ -82,6 +89,8 @@ def load_config(overrides: Sequence[str] = ()):
             return compose(config_name="config", overrides=overrides)
         except (HydraException, OmegaConfBaseException) as exc:
             error = _hydra_error(exc)
+        except TypeError as exc:  # OmegaConf cannot delete a list item (~task.rewards.0)
+            error = ConfigError("overrides", "overrides Hydra can apply", hint=str(exc))
         raise _unknown_key(error, overrides) or error
 
 

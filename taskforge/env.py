@@ -69,6 +69,7 @@ class TimedEnv(gym.Env):
         self._names = [d.name for d in self._devices]
         self._index = {n: i for i, n in enumerate(self._names)}
         self._override: dict[int, tuple] = {}
+        self._held_at = 0.0
         self.missed_total = 0
         #: device counters of the runtime, kept when the env closes
         self.last_telemetry: dict = {}
@@ -186,6 +187,30 @@ class TimedEnv(gym.Env):
             info["outcome"] = sorted(k for k, v in st.outcome.items() if v)
             self._finish(terminated, truncated)
         return obs, reward, terminated, truncated, info
+
+    def hold(self) -> None:
+        """Hold every device in its safe command: the start of a learning-update pause. The
+        episode stays open; :meth:`resume` ends the pause."""
+        if self._done:
+            raise RuntimeError("hold() needs an episode in progress")
+        self._hold_all(self._safes)
+        self._held_at = self._runtime.now()
+
+    def resume(self) -> tuple[np.ndarray, dict]:
+        """End a pause: re-phase the step schedule, let one action cycle pass with the devices
+        still held, and return a fresh observation built only from packets newer than the
+        pause's end (the episode's step count does not advance). The next ``step`` then starts
+        a fresh cycle, so no transition spans the pause."""
+        rt, st = self._runtime, self._state
+        pause_end = rt.now()
+        rt.rephase()
+        rt.wait_cycle()
+        rt.wait_fresh(pause_end)
+        rt.check()
+        st.now = rt.now()
+        st.capture()
+        return self._observe(st), {"packet_age": self._ages(st),
+                                   "paused_s": pause_end - self._held_at}
 
     def close(self) -> None:
         try:

@@ -23,8 +23,9 @@ def _job(cfg: DictConfig) -> float | None:
     from taskforge.run import execute, prepare
 
     try:
-        prep = prepare(cfg)
-        run_dir = Path(HydraConfig.get().runtime.output_dir)
+        hc = HydraConfig.get()
+        prep = prepare(cfg, choices=dict(hc.runtime.choices))
+        run_dir = Path(hc.runtime.output_dir)
         summary = execute(prep, run_dir)
     except ConfigError as exc:
         print(f"taskforge: error: {exc}", file=sys.stderr)
@@ -32,14 +33,20 @@ def _job(cfg: DictConfig) -> float | None:
     except TaskforgeError as exc:
         print(f"taskforge: error: {exc}", file=sys.stderr)
         sys.exit(1)
-    t = summary["timing"]
-    mean = summary["mean_return"]
-    print(f"{summary['episodes']} episodes, mean return "
-          f"{'n/a' if mean is None else f'{mean:.4f}'}; missed cycles {t['missed_cycles']}, "
-          f"cycle error p99 {t['cycle_error_ms']['p99']} ms, packet age p99 "
-          f"{t['packet_age_ms']['p99']} ms")
-    print(f"run directory: {run_dir}")
-    return mean
+    return report_end(summary)
+
+
+def report_end(summary: dict) -> float | None:
+    """Print the run's last lines; exit 130 for an interrupted run (checkpointed)."""
+    from taskforge.run import summary_line
+
+    print(summary_line(summary))
+    print(f"run directory: {summary['run_dir']}")
+    if summary["status"] == "interrupted":
+        print(f"taskforge: interrupted; checkpoint written. Resume with: taskforge run "
+              f"resume={summary['run_dir']}", file=sys.stderr)
+        sys.exit(130)
+    return summary["mean_return"]
 
 
 def launch(args: Sequence[str]) -> int:

@@ -44,6 +44,7 @@ _BUILTIN_MODULES = (
     "taskforge.resets.drive",
     "taskforge.agents.scripted",
     "taskforge.agents.create2",
+    "taskforge.agents.sb3",
 )
 
 

@@ -1,11 +1,37 @@
 """``taskforge run``: one run of an agent on a task, written to its own directory.
 
-The run directory holds ``config.yaml`` (the resolved config that rebuilds the run),
-``episodes.csv`` (one flushed row per finished episode: ``wall_time_s`` is wall time since the
-start, ``sim_time_s`` the runtime clock's time since the first observation, which is simulated
-time on the simulated clock), ``timing.json`` (cycle, lateness,
-missed-cycle and packet-age statistics, device counters) and ``run.log`` (reset messages and
-episode-ending reasons such as a temperature limit).
+The run directory holds:
+
+* ``config.yaml``: the resolved config that rebuilds the run;
+* ``run.json``: what the run is (task, agent, algorithm, configuration label, hyper-parameters,
+  seed) and how far it got (status ``running``/``completed``/``interrupted``/``failed``,
+  episodes, steps, mean return over the whole run (the study's performance), final 10-episode
+  mean), replaced atomically as the run goes;
+* ``episodes.csv``: one flushed row per finished episode. ``wall_time_s`` is wall time since the
+  start (left empty on the simulated clock, so that the same seed gives the same file byte for
+  byte), ``sim_time_s`` the runtime clock's time since the first observation;
+* ``timing.json``: cycle, lateness, missed-cycle and packet-age statistics, learning-update
+  pauses, device counters (of the last segment, for a resumed run);
+* ``run.log``: reset messages, episode-ending reasons, pauses, checkpoints, resumes;
+* ``tb/``: TensorBoard events (returns, timing, pauses, the agent's losses);
+* ``checkpoints/``: see :mod:`taskforge.checkpoint`.
+
+Steps: a run ends at the first episode end at or after ``steps`` (never in the middle of an
+episode; a task without a time limit is cut at ``steps`` plus one episode's steps, and that last
+episode is logged with reason ``end of run``). SIGINT or SIGTERM ends the current episode at once
+(the robot is held safe; the row's reason is ``interrupted``), writes a checkpoint and returns
+with status ``interrupted``; ``taskforge run resume=<dir>`` continues. After SIGKILL, a resume
+continues from the last checkpoint (see :mod:`taskforge.checkpoint` for the rows after it).
+
+Re-seeding: the env is reset with ``seed`` at the start and with a seed drawn from
+``(seed, checkpoint index)`` after every checkpoint, on the simulated clock restarting the
+simulators too. An uninterrupted run and a run resumed from any checkpoint therefore see the same
+episodes, and on the simulated clock both give the same ``episodes.csv``.
+
+Learning-update pauses: when the agent reports an update due, the robot is held in its safe
+state, the update runs, and the episode resumes with a fresh cycle and a fresh observation
+(:meth:`TimedEnv.resume`); pauses are counted and timed in ``timing.json``, ``run.log`` and
+TensorBoard.
 """
 
 from __future__ import annotations
@@ -13,14 +39,23 @@ from __future__ import annotations
 import csv
 import json
 import logging
+import signal
+import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from taskforge.agents.base import Agent, AgentSpec
+from taskforge.checkpoint import (
+    Counters,
+    latest_checkpoint,
+    truncate_episodes,
+    write_checkpoint,
+    write_json,
+)
 from taskforge.compose import Task, compose_task
 from taskforge.config import RunParams, run_params
 from taskforge.env import TimedEnv, check_transports
@@ -28,12 +63,16 @@ from taskforge.params import build_params
 from taskforge.registry import REGISTRY
 
 log = logging.getLogger("taskforge.run")
+#: checkpoints and learning pauses: to run.log only (not to Hydra's console)
+events = logging.getLogger("taskforge.run.events")
+events.propagate = False
 
 EPISODE_COLUMNS = (
     "episode", "return", "length", "reason", "outcome", "seed", "wall_time_s", "sim_time_s",
     "total_steps",
     "mean_cycle_ms", "max_lateness_ms", "missed_cycles", "max_packet_age_ms",
 )
+INTERRUPTED = "interrupted"
 
 
 @dataclass(frozen=True)
@@ -45,9 +84,11 @@ class Prepared:
     agent_cls: type
     agent_params: Any
     config: dict
+    #: the config-group choices (task and agent file names), when known
+    choices: dict = field(default_factory=dict)
 
 
-def prepare(cfg) -> Prepared:
+def prepare(cfg, choices: dict | None = None) -> Prepared:
     """Validate the whole root config (run keys, task, agent). Raises ConfigError."""
     from omegaconf import OmegaConf
 
@@ -61,9 +102,9 @@ def prepare(cfg) -> Prepared:
 
         raise ConfigError("agent.type", "the name of a registered agent", hint="missing")
     agent_cls = REGISTRY.get("agent", agent_type, "agent.type")
-    agent_params = build_params(agent_cls.Params, agent_cfg, "agent")
+    agent_params = build_params(agent_cls.Params, agent_cfg, "agent", reserved=("type",))
     config = OmegaConf.to_container(cfg, resolve=True)
-    return Prepared(params, task, agent_cls, agent_params, config)
+    return Prepared(params, task, agent_cls, agent_params, config, dict(choices or {}))
 
 
 def agent_spec(env: TimedEnv) -> AgentSpec:
@@ -90,6 +131,7 @@ class _Timing:
     ages: list[float] = field(default_factory=list)
     missed: int = 0
     episode_start: int = 0
+    missed_before: int = 0
 
     def add(self, info: dict) -> None:
         self.cycles.append(info["cycle"])
@@ -97,15 +139,17 @@ class _Timing:
         self.ages.append(max(info["packet_age"].values(), default=0.0))
         self.missed += info["missed"]
 
-    def episode_row(self, missed_before: int) -> dict:
+    def episode_row(self) -> dict:
         s = self.episode_start
         cyc, late, age = self.cycles[s:], self.lateness[s:], self.ages[s:]
-        return {
+        row = {
             "mean_cycle_ms": round(1e3 * float(np.mean(cyc)), 4) if cyc else "",
             "max_lateness_ms": round(1e3 * max(late), 4) if late else "",
-            "missed_cycles": self.missed - missed_before,
+            "missed_cycles": self.missed - self.missed_before,
             "max_packet_age_ms": round(1e3 * max(age), 4) if age else "",
         }
+        self.missed_before, self.episode_start = self.missed, len(self.cycles)
+        return row
 
     def summary(self) -> dict:
         err = np.abs(np.asarray(self.cycles[1:]) - self.dt) * 1e3 if len(self.cycles) > 1 else []
@@ -127,99 +171,299 @@ class _Timing:
         }
 
 
-def execute(prep: Prepared, run_dir: Path) -> dict:
-    """Run ``prep`` and write the run directory. Returns the run's summary: ``episodes``,
-    ``mean_return`` (over every finished episode, the study's performance measure) and the
-    timing summary also written to ``timing.json``."""
+class _StopFlag:
+    """SIGINT / SIGTERM set the flag (the run ends its episode, checkpoints and returns); a
+    second signal raises KeyboardInterrupt. Installed only in the main thread."""
+
+    def __init__(self) -> None:
+        self.signal: int | None = None
+        self._saved: dict[int, Any] = {}
+
+    def __enter__(self) -> _StopFlag:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._saved[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.signal is not None:
+            raise KeyboardInterrupt
+        self.signal = signum
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._saved.items():
+            signal.signal(sig, handler)
+
+
+class _Run:
+    """The state of one run segment (a fresh run, or a resumed one up to its end)."""
+
+    def __init__(self, prep: Prepared, run_dir: Path, counters: Counters):
+        self.prep, self.p, self.dir, self.c = prep, prep.params, run_dir, counters
+        self.timing = _Timing(prep.task.timing.action_cycle)
+        self.returns: list[float] = _returns(run_dir / "episodes.csv")
+        self.t0 = time.monotonic()
+        self.clock0 = 0.0
+        self.tb = _tensorboard(run_dir, counters.steps) if prep.params.tensorboard else None
+        self.status = "running"
+        self.agent: Agent | None = None
+
+    # -- records ----------------------------------------------------------------------------
+    def run_json(self) -> dict:
+        a, p = self.agent, self.p
+        r = self.returns
+        return {
+            "task": self.prep.task.name, "task_config": self.prep.choices.get("task"),
+            "agent": self.prep.config.get("agent", {}).get("type"),
+            "algorithm": getattr(a, "algorithm", None), "learns": bool(getattr(a, "learns", 0)),
+            "configuration": a.configuration() if a else None,
+            "hyperparameters": a.hyperparameters() if a else {},
+            "seed": p.seed, "clock": p.clock, "steps": p.steps, "status": self.status,
+            "episodes": self.c.episodes, "total_steps": self.c.steps,
+            "mean_return": float(np.mean(r)) if r else None,
+            "final_mean_return": float(np.mean(r[-10:])) if r else None,
+            "pauses": self.c.pauses, "pause_s": round(self.c.pause_s, 6),
+        }
+
+    def write_run_json(self) -> None:
+        write_json(self.dir / "run.json", self.run_json())
+
+    def scalar(self, tag: str, value: float, step: int | None = None) -> None:
+        if self.tb is not None:
+            self.tb.add_scalar(tag, value, self.c.steps if step is None else step)
+
+    def checkpoint(self) -> None:
+        self.c.segment += 1
+        self._fold_times()
+        write_checkpoint(self.dir, self.c, self.agent.save, keep=self.p.keep_checkpoints)
+        self.write_run_json()
+        events.info("checkpoint at step %d (episode %d)", self.c.steps, self.c.episodes)
+
+    def _fold_times(self) -> None:
+        now = time.monotonic()
+        self.c.wall_s += now - self.t0
+        self.t0 = now
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+def execute(prep: Prepared, run_dir: Path, *, resume: bool = False) -> dict:
+    """Run ``prep`` and write the run directory (``resume``: continue the run already in it).
+
+    Returns the run's summary: ``episodes``, ``mean_return`` (over every finished episode, the
+    study's performance measure), ``status`` and the timing summary also in ``timing.json``."""
     run_dir.mkdir(parents=True, exist_ok=True)
-    _write_config(prep.config, run_dir / "config.yaml")
-    p = prep.params
-    env = TimedEnv(prep.task, clock=p.clock)
+    counters = _start_files(prep, run_dir, resume)
+    run = _Run(prep, run_dir, counters)
     handler = logging.FileHandler(run_dir / "run.log")
+    handler.setFormatter(logging.Formatter("%(message)s"))
     log.addHandler(handler)
-    timing = _Timing(prep.task.timing.action_cycle)
-    returns: list[float] = []
-    outcome = "completed"
+    events.addHandler(handler)
+    events.setLevel(logging.INFO)
+    env = TimedEnv(prep.task, clock=prep.params.clock)
     try:
-        agent = prep.agent_cls(prep.agent_params, agent_spec(env), seed=p.seed)
-        _loop(env, agent, p, run_dir, timing, returns)
+        with _StopFlag() as stop:
+            _run(run, env, stop, resume)
     except BaseException as exc:  # the figures of a failed run matter most: write them too
-        outcome = f"stopped: {type(exc).__name__}: {exc}"
-        log.error("run %s", outcome)
+        run.status = f"failed: {type(exc).__name__}: {exc}"
+        log.error("run %s", run.status)
         raise
     finally:
         env.close()
-        summary = timing.summary()
-        summary["outcome"] = outcome
-        summary["devices"] = dict(env.last_telemetry)
+        summary = run.timing.summary()
+        summary.update(outcome=run.status, pauses=_pause_summary(run.c),
+                       devices=dict(env.last_telemetry))
         (run_dir / "timing.json").write_text(json.dumps(summary, indent=2))
+        if run.status.startswith("failed"):
+            run.status = "failed"
+        run.write_run_json()
+        run.close()
         log.removeHandler(handler)
+        events.removeHandler(handler)
         handler.close()
-    mean = float(np.mean(returns)) if returns else None
-    return {"episodes": len(returns), "mean_return": mean, "timing": summary}
+    mean = float(np.mean(run.returns)) if run.returns else None
+    return {"episodes": run.c.episodes, "mean_return": mean, "status": run.status,
+            "timing": summary, "run_dir": str(run_dir)}
 
 
-def _loop(env: TimedEnv, agent: Agent, p: RunParams, run_dir: Path, timing: _Timing,
-          returns: list[float]) -> None:
-    """Run ``p.steps`` steps; write one row per finished episode; append its return."""
-    bar = _progress(p)
-    t_start = time.monotonic()
-    with (run_dir / "episodes.csv").open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=EPISODE_COLUMNS)
-        writer.writeheader()
-        fh.flush()
-        steps, episode = 0, 0
-        obs, info = env.reset(seed=p.seed)
-        t_clock = env.runtime.now()
-        _log_resets(info)
-        agent.reset(obs, info)
-        ep_return, ep_len, missed_before = 0.0, 0, 0
-        while steps < p.steps:
-            action = agent.act(obs, info)
-            for device, command in agent.commands().items():
-                env.command(device, command)
-            obs2, reward, term, trunc, info = env.step(action)
-            agent.observe(obs2, action, reward, term, trunc, info)
-            timing.add(info)
-            steps, ep_return, ep_len, obs = steps + 1, ep_return + reward, ep_len + 1, obs2
-            if not (term or trunc):
-                continue
-            episode += 1
-            returns.append(ep_return)
-            reason = info.get("reason") or ""
-            if reason and reason != "time limit":
-                log.warning("episode %d ended: %s", episode, reason)
-            writer.writerow({
-                "episode": episode, "return": round(ep_return, 6), "length": ep_len,
-                "reason": reason, "outcome": " ".join(info.get("outcome", ())), "seed": p.seed,
-                "wall_time_s": round(time.monotonic() - t_start, 4),
-                "sim_time_s": round(env.runtime.now() - t_clock, 4), "total_steps": steps,
-                **timing.episode_row(missed_before),
-            })
-            fh.flush()
-            bar.update(ep_len)
-            bar.set_postfix(episodes=episode, ret=f"{np.mean(returns[-10:]):.3f}",
-                            missed=timing.missed)
-            missed_before, timing.episode_start = timing.missed, len(timing.cycles)
-            ep_return, ep_len = 0.0, 0
-            if steps < p.steps:
-                obs, info = env.reset()
-                _log_resets(info)
-                agent.reset(obs, info)
-        bar.update(ep_len)
+def _start_files(prep: Prepared, run_dir: Path, resume: bool) -> Counters:
+    """Write the files of a new run, or repair those of a resumed one (rows after the last
+    checkpoint moved aside); return the counters to continue from."""
+    if not resume:
+        _write_config(prep.config, run_dir / "config.yaml")
+        with (run_dir / "episodes.csv").open("w", newline="") as fh:
+            csv.writer(fh).writerow(EPISODE_COLUMNS)
+        return Counters()
+    found = latest_checkpoint(run_dir)
+    counters = found[1] if found else Counters()
+    moved = truncate_episodes(run_dir / "episodes.csv", counters.episodes, EPISODE_COLUMNS)
+    with (run_dir / "run.log").open("a") as fh:
+        where = f"step {counters.steps}" if found else "the start"
+        fh.write(f"resume from {where} "
+                 f"(episode {counters.episodes}); {moved} later episode rows moved to "
+                 f"episodes.discarded.csv\n")
+    return counters
+
+
+def _run(run: _Run, env: TimedEnv, stop: _StopFlag, resume: bool) -> None:
+    p = run.p
+    agent = run.prep.agent_cls(run.prep.agent_params, agent_spec(env), seed=p.seed)
+    run.agent = agent
+    found = latest_checkpoint(run.dir) if resume else None
+    if found and agent.learns:
+        agent.load(found[0] / "agent")
+    run.write_run_json()
+    bar = _progress(p, run.c.steps)
+    try:
+        _loop(run, env, agent, stop, bar)
+    finally:
         bar.close()
 
 
-def _log_resets(info: dict) -> None:
+def _segment_seed(seed: int, segment: int) -> int:
+    if segment == 0:
+        return seed
+    return int(np.random.SeedSequence([seed, segment]).generate_state(1)[0] & 0x7FFFFFFF)
+
+
+def _loop(run: _Run, env: TimedEnv, agent: Agent, stop: _StopFlag, bar) -> None:
+    """Episodes until ``steps`` (see the module docstring); one row per finished episode."""
+    p, c = run.p, run.c
+    limit = p.steps + run.prep.task.timing.steps
+    next_ckpt = (c.steps // p.checkpoint_every + 1) * p.checkpoint_every
+    with (run.dir / "episodes.csv").open("a", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=EPISODE_COLUMNS)
+        obs, info = _reset(run, env, agent, _segment_seed(p.seed, c.segment))
+        run.clock0 = env.runtime.now()
+        ep_return, ep_len, steps = 0.0, 0, c.steps
+        while True:
+            action = agent.act(obs, info)
+            for device, command in agent.commands().items():
+                env.command(device, command)
+            obs, reward, term, trunc, info = env.step(action)
+            agent.observe(obs, action, reward, term, trunc, info)
+            run.timing.add(info)
+            steps, ep_return, ep_len = steps + 1, ep_return + reward, ep_len + 1
+            done = term or trunc
+            reason = info.get("reason") or ""
+            if not done and (stop.signal is not None or steps >= limit):
+                env.hold()  # the robot stops now; the episode ends here
+                done, reason = True, INTERRUPTED if stop.signal is not None else "end of run"
+            paused = agent.update_due()
+            if paused:
+                _pause(run, env, agent, steps)
+            if not done:
+                if paused:
+                    obs, info = env.resume()
+                continue
+            c.steps, c.episodes = steps, c.episodes + 1
+            _finish_episode(run, env, writer, fh, ep_return, ep_len, reason, info)
+            bar.update(ep_len)
+            bar.set_postfix(episodes=c.episodes, ret=f"{np.mean(run.returns[-10:]):.3f}",
+                            missed=run.timing.missed, pauses=c.pauses)
+            ep_return, ep_len = 0.0, 0
+            final = stop.signal is not None or steps >= p.steps
+            if final or steps >= next_ckpt:
+                _fold_clock(run, env)
+                run.checkpoint()
+                next_ckpt = (steps // p.checkpoint_every + 1) * p.checkpoint_every
+                if final:
+                    break
+                obs, info = _reset(run, env, agent, _segment_seed(p.seed, c.segment))
+                run.clock0 = env.runtime.now()
+            else:
+                obs, info = _reset(run, env, agent, None)
+    run.status = INTERRUPTED if stop.signal is not None else "completed"
+    if stop.signal is not None:
+        log.warning("interrupted by %s at step %d; resume with: taskforge run resume=%s",
+                    signal.Signals(stop.signal).name, c.steps, run.dir)
+
+
+def _reset(run: _Run, env: TimedEnv, agent: Agent, seed: int | None):
+    obs, info = env.reset(seed=seed)
     for line in info.get("reset_log", ()):
         log.warning("reset: %s", line)
+    agent.reset(obs, info)
+    return obs, info
 
 
-def _progress(p: RunParams):
+def _fold_clock(run: _Run, env: TimedEnv) -> None:
+    """Add this segment's runtime-clock time to the counters (a re-seed restarts the
+    simulated clock at 0)."""
+    run.c.clock_s += env.runtime.now() - run.clock0
+    run.clock0 = env.runtime.now()
+
+
+def _pause(run: _Run, env: TimedEnv, agent: Agent, steps: int) -> None:
+    """A learning-update pause: hold the robot, update, log the pause and the losses."""
+    if not env._done:
+        env.hold()
+    t = time.monotonic()
+    agent.update()
+    dt = time.monotonic() - t
+    c = run.c
+    c.pauses, c.pause_s, c.pause_max_s = c.pauses + 1, c.pause_s + dt, max(c.pause_max_s, dt)
+    events.info("learning update %d: robot held %.3f s (step %d)", c.pauses, dt, steps)
+    run.scalar("pauses/duration_s", dt, steps)
+    for key, value in agent.pop_metrics().items():
+        run.scalar(key, value, steps)
+
+
+def _finish_episode(run: _Run, env: TimedEnv, writer, fh, ep_return: float, ep_len: int,
+                    reason: str, info: dict) -> None:
+    c, p = run.c, run.p
+    run.returns.append(ep_return)
+    if reason and reason != "time limit":
+        log.warning("episode %d ended: %s", c.episodes, reason)
+    wall = "" if p.clock == "sim" else round(c.wall_s + time.monotonic() - run.t0, 4)
+    timing = run.timing.episode_row()
+    writer.writerow({
+        "episode": c.episodes, "return": round(ep_return, 6), "length": ep_len,
+        "reason": reason, "outcome": " ".join(info.get("outcome", ())), "seed": p.seed,
+        "wall_time_s": wall, "sim_time_s": round(c.clock_s + env.runtime.now() - run.clock0, 4),
+        "total_steps": c.steps, **timing,
+    })
+    fh.flush()
+    run.scalar("episode/return", ep_return)
+    run.scalar("episode/length", ep_len)
+    run.scalar("timing/missed_cycles", timing["missed_cycles"])
+    if timing["max_lateness_ms"] != "":
+        run.scalar("timing/max_lateness_ms", timing["max_lateness_ms"])
+    if agent_learns(run.agent):
+        for key, value in run.agent.pop_metrics().items():
+            run.scalar(key, value)
+
+
+def agent_learns(agent: Agent | None) -> bool:
+    return bool(agent is not None and agent.learns)
+
+
+def _pause_summary(c: Counters) -> dict:
+    return {"count": c.pauses, "total_s": round(c.pause_s, 6), "max_s": round(c.pause_max_s, 6),
+            "mean_s": round(c.pause_s / c.pauses, 6) if c.pauses else None}
+
+
+def _returns(csv_path: Path) -> list[float]:
+    if not csv_path.exists():
+        return []
+    with csv_path.open(newline="") as fh:
+        return [float(r["return"]) for r in csv.DictReader(fh)]
+
+
+def _tensorboard(run_dir: Path, purge_step: int):
+    """A TensorBoard writer; on a resume, events after the checkpoint's step are dropped."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    return SummaryWriter(str(run_dir / "tb"), purge_step=purge_step or None)
+
+
+def _progress(p: RunParams, initial: int):
     from tqdm import tqdm
 
-    return tqdm(total=p.steps, unit="step", disable=not p.progress, dynamic_ncols=True,
-                mininterval=0.5)
+    return tqdm(total=p.steps, initial=initial, unit="step", disable=not p.progress,
+                dynamic_ncols=True, mininterval=0.5)
 
 
 def _write_config(config: dict, path: Path) -> None:
@@ -227,3 +471,43 @@ def _write_config(config: dict, path: Path) -> None:
 
     clean = {k: v for k, v in config.items() if k != "hydra"}
     path.write_text(OmegaConf.to_yaml(OmegaConf.create(clean)))
+
+
+def resume_config(run_dir: Path, overrides: list[str]):
+    """The config of the run in ``run_dir`` with ``overrides`` of the run-level keys that may
+    change on a resume (``steps``, ``progress``, ``checkpoint_every``...)."""
+    from omegaconf import OmegaConf
+
+    from taskforge.errors import ConfigError
+
+    path = run_dir / "config.yaml"
+    if not path.exists():
+        raise ConfigError("resume", "a run directory (with config.yaml)", str(run_dir))
+    cfg = OmegaConf.load(path)
+    allowed = {"steps", "progress", "checkpoint_every", "keep_checkpoints", "tensorboard"}
+    for item in overrides:
+        key = item.partition("=")[0]
+        if key == "resume":
+            continue
+        if key not in allowed:
+            raise ConfigError(key, "only " + ", ".join(sorted(allowed)) + " may change on a "
+                              "resume", item)
+        cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([item]))
+    cfg.resume = None
+    choices = {}
+    if (run_dir / "run.json").exists():
+        choices = {"task": json.loads((run_dir / "run.json").read_text()).get("task_config")}
+    return cfg, choices
+
+
+def summary_line(summary: dict) -> str:
+    """The one line ``taskforge run`` prints at the end of a run."""
+    t, mean = summary["timing"], summary["mean_return"]
+    return (f"{summary['episodes']} episodes, mean return "
+            f"{'n/a' if mean is None else f'{mean:.4f}'}; missed cycles {t['missed_cycles']}, "
+            f"cycle error p99 {t['cycle_error_ms']['p99']} ms, packet age p99 "
+            f"{t['packet_age_ms']['p99']} ms; {t['pauses']['count']} learning pauses")
+
+
+__all__ = ["EPISODE_COLUMNS", "Counters", "Prepared", "agent_spec", "asdict", "execute",
+           "prepare", "resume_config", "summary_line"]

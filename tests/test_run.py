@@ -45,7 +45,7 @@ def reacher_run(tmp_path_factory):
 def test_run_directory_files(reacher_run):
     _, run_dir, _ = reacher_run
     assert {p.name for p in run_dir.iterdir()} == {"config.yaml", "episodes.csv", "timing.json",
-                                                   "run.log"}
+                                                   "run.log", "run.json", "tb", "checkpoints"}
 
 
 def test_config_yaml_reloads_and_rebuilds_the_run(reacher_run):
@@ -81,12 +81,10 @@ def test_episodes_csv_one_row_per_finished_episode(reacher_run):
         assert float(r["max_lateness_ms"]) == 0.0
         assert int(r["missed_cycles"]) == 0
         assert float(r["max_packet_age_ms"]) == pytest.approx(0.0, abs=1e-6)
-        assert float(r["wall_time_s"]) >= 0.0
+        assert r["wall_time_s"] == ""  # simulated clock: the file repeats byte for byte
     sim = [float(r["sim_time_s"]) for r in data]
-    wall = [float(r["wall_time_s"]) for r in data]
     assert sim == sorted(sim) and len(set(sim)) == 4
     assert sim[0] >= 2.0 - 1e-3  # at least the episode
-    assert wall == sorted(wall)
 
 
 def test_timing_json_keys(reacher_run):
@@ -115,14 +113,20 @@ def test_timing_json_has_lateness_statistics(reacher_run):
 
 def test_run_log_is_quiet_on_time_limits(reacher_run):
     _, run_dir, _ = reacher_run
-    assert (run_dir / "run.log").read_text() == ""
+    assert (run_dir / "run.log").read_text() == "checkpoint at step 200 (episode 4)\n"
 
 
-def test_unfinished_last_episode_has_no_row(tmp_path):
+def test_the_last_episode_is_finished_not_cut(tmp_path):
     _, run_dir, summary = run(tmp_path, steps=220)
     _, data = rows(run_dir)
-    assert [int(r["total_steps"]) for r in data] == [50, 100, 150, 200]
-    assert timing_of(summary)["steps"] == 220
+    assert [int(r["total_steps"]) for r in data] == [50, 100, 150, 200, 250]
+    assert timing_of(summary)["steps"] == 250
+
+
+def test_a_task_without_a_time_limit_is_cut_one_episode_after_steps(tmp_path):
+    _, run_dir, summary = run(tmp_path, "task.terminations=[]", steps=30)
+    _, data = rows(run_dir)
+    assert [(int(r["length"]), r["reason"]) for r in data] == [(80, "end of run")]
 
 
 def test_reset_warnings_and_limit_endings_go_to_run_log(tmp_path):
@@ -159,6 +163,11 @@ def test_same_seed_same_returns(tmp_path):
 def test_invalid_config_is_rejected_before_running(override, error, match):
     with pytest.raises(error, match=match):
         prepare(load_config(["task=dxl_reacher", "agent=pid", override]))
+
+
+def test_deleting_a_list_item_is_a_config_error_not_a_traceback():
+    with pytest.raises(ConfigError, match=r"^overrides: expected overrides Hydra can apply"):
+        load_config(["~task.terminations.0"])
 
 
 def test_unknown_pid_label_fails_at_execute(tmp_path):

@@ -3,12 +3,26 @@
 An agent is built from its validated params and an :class:`AgentSpec` that describes the task it
 acts in (spaces, the named observation layout, the action map), and is driven by the run loop:
 ``reset`` at each episode start, ``act`` each step, ``observe`` after each step.
+
+Learners (``learns = True``) add, for the run loop of ``taskforge.run``:
+
+* ``update_due()`` / ``update()``: checked after every step; when an update is due the run holds
+  the robot in its safe state, calls ``update()``, and starts a fresh cycle with a fresh
+  observation (a *learning-update pause*, logged). Work short enough for one action cycle (an
+  off-policy gradient step) may instead run inside ``observe``.
+* ``save(dir)`` / ``load(dir)``: the agent's whole state (weights, optimizers, buffers, RNG
+  states, counters) into an empty directory the run makes atomic; files load without unpickling
+  code (``torch.load(..., weights_only=True)``, ``.npz`` without pickle).
+* ``hyperparameters()`` / ``configuration()``: the resolved values in the study's names and the
+  label of the search configuration they came from, written to ``run.json`` for the report.
+* ``pop_metrics()``: scalars (losses...) since the last call, logged to TensorBoard.
 """
 
 from __future__ import annotations
 
 import abc
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -50,6 +64,10 @@ class Agent(abc.ABC):
     """Base class of registered agents."""
 
     Params: ClassVar[type]
+    #: the study's algorithm name (``PPO``...) of a learner; None for scripted agents
+    algorithm: ClassVar[str | None] = None
+    #: True for learners: the run checkpoints them and pauses the robot for their updates
+    learns: ClassVar[bool] = False
 
     def __init__(self, params: Any, spec: AgentSpec, *, seed: int, path: str = "agent"):
         self.params = params
@@ -69,4 +87,30 @@ class Agent(abc.ABC):
     def commands(self) -> dict[str, tuple]:
         """Device commands (device name -> full command tuple) that replace the action map
         for the next step; scripted agents that drive a device in its own terms use it."""
+        return {}
+
+    # -- learners (see the module docstring); scripted agents keep these defaults ----------
+    def update_due(self) -> bool:
+        """A learning update is due now (checked after each step)."""
+        return False
+
+    def update(self) -> None:
+        """Run the due learning update (the robot is held safe meanwhile)."""
+
+    def save(self, directory: Path) -> None:
+        """Write the whole agent state into ``directory`` (exists, empty)."""
+
+    def load(self, directory: Path) -> None:
+        """Restore the state :meth:`save` wrote."""
+
+    def hyperparameters(self) -> dict[str, Any]:
+        """The resolved hyper-parameters, in the study's names."""
+        return {}
+
+    def configuration(self) -> str | None:
+        """Label of the search configuration (``paper-07``...); None for scripted agents."""
+        return None
+
+    def pop_metrics(self) -> dict[str, float]:
+        """Training scalars accumulated since the last call."""
         return {}
