@@ -4,6 +4,7 @@
 
     taskforge run [hydra overrides...]     run an agent on a task (a Hydra app; -m for sweeps)
     taskforge check [overrides...]         print the resolved task without opening a device
+    taskforge report <dir>... [--out DIR]  figures (PNG) and tables (CSV) from run directories
     taskforge plugins                      list every registered part and where it comes from
     taskforge sim <robot> [options...]     run a robot's protocol-speaking simulator
 
@@ -30,7 +31,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("usage:\n" + USAGE)
         return 0 if args else 2
     command, rest = args[0], args[1:]
-    handlers = {"run": cmd_run, "check": cmd_check, "plugins": cmd_plugins, "sim": cmd_sim}
+    handlers = {"run": cmd_run, "check": cmd_check, "plugins": cmd_plugins, "sim": cmd_sim,
+                "report": cmd_report}
     if command not in handlers:
         return _fail(ConfigError("command", "one of " + ", ".join(handlers), command), 2)
     try:
@@ -107,6 +109,13 @@ def _overrides(args: list[str]) -> list[str]:
         if not a.lstrip("+~").startswith("hydra."):
             out.append(a)
     return out
+
+
+# -- report ---------------------------------------------------------------------------------
+def cmd_report(args: list[str]) -> int:
+    from taskforge.report import main as report_main
+
+    return report_main(args)
 
 
 # -- plugins --------------------------------------------------------------------------------

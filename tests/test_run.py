@@ -124,7 +124,7 @@ def test_the_last_episode_is_finished_not_cut(tmp_path):
 
 
 def test_a_task_without_a_time_limit_is_cut_one_episode_after_steps(tmp_path):
-    _, run_dir, summary = run(tmp_path, "task.terminations=[]", steps=30)
+    _, run_dir, _ = run(tmp_path, "task.terminations=[]", steps=30)
     _, data = rows(run_dir)
     assert [(int(r["length"]), r["reason"]) for r in data] == [(80, "end of run")]
 

@@ -21,3 +21,6 @@ hydra:
     subdir: ${hydra:job.num}_${hydra:runtime.choices.task}_${hydra:runtime.choices.agent}
   job:
     chdir: false
+  callbacks:
+    report:  # every multirun ends with <sweep dir>/report (figures and tables)
+      _target_: taskforge.report.ReportCallback
