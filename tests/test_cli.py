@@ -12,6 +12,7 @@ import pytest
 
 import taskforge.registry as registry_mod
 from taskforge.cli import main
+from taskforge.errors import ConfigError
 from taskforge.registry import REGISTRY
 
 BUILTINS = {
@@ -197,7 +198,7 @@ def test_check_ignores_hydra_keys(capsys):
         (["check", "-m"], r"arguments: expected no -m for check"),
         (["check", "dxl_reacher"], r"arguments: expected key=value overrides \(e\.g\. "
                                    r"task=dxl_reacher\), found 'dxl_reacher'"),
-        (["nope"], r"command: expected one of run, check, plugins, sim, found 'nope'"),
+        (["nope"], r"command: expected one of run, check, plugins, sim, report, found 'nope'"),
         (["sim", "nope"], r"sim: expected a known simulator \([^)]*dxl[^)]*\), found 'nope'"),
     ],
     ids=["weight_high", "unknown_task", "rw_cycle", "unknown_agent", "run_param", "unknown_key",
@@ -239,6 +240,7 @@ def test_unknown_command_process_exits_2():
     assert proc.returncode == 2
     assert proc.stdout == ""
     assert proc.stderr == ("taskforge: error: command: expected one of run, check, plugins, sim, "
+                           "report, "
                            "found 'frobnicate'\n")
 
 
@@ -248,3 +250,25 @@ def test_check_process_exits_0():
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr == ""
     assert "[4:5] previous_action (previous_action)" in proc.stdout
+
+
+@pytest.mark.parametrize(("args", "pattern"), [
+    (["report", "/nonexistent/runs"], r"^taskforge: error: /nonexistent/runs: expected "),
+    (["run", "resume=/nonexistent/run"], r"^taskforge: error: resume: expected a run directory"),
+    (["run", "resume=/nonexistent/run", "seed=3"], r"^taskforge: error: "),
+], ids=["report-missing-dir", "resume-missing-dir", "resume-with-other-keys"])
+def test_report_and_resume_errors_exit_2_with_one_line(args, pattern):
+    proc = subprocess.run([*_cli(), *args], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and re.search(pattern, lines[0]), proc.stderr
+
+
+def test_resume_refuses_to_change_the_seed(tmp_path):
+    from taskforge.run import resume_config
+
+    (tmp_path / "config.yaml").write_text("seed: 0\nsteps: 10\n")
+    with pytest.raises(ConfigError, match=r"^seed: expected only .* may change on a resume"):
+        resume_config(tmp_path, ["resume=x", "seed=3"])
+    cfg, _ = resume_config(tmp_path, ["resume=x", "steps=20"])
+    assert cfg.steps == 20 and cfg.resume is None
