@@ -127,3 +127,39 @@ def test_gymnasium_make_registered_ids():
     e = gym.make("taskforge/DXL-Tracker-v0", overrides=["task.timing.episode=2.0"])
     assert e.unwrapped.task.timing.steps == 50
     e.close()
+
+
+def test_a_learning_pause_holds_the_device_and_resumes_with_a_fresh_cycle():
+    e = TimedEnv(load_task("dxl_reacher"))
+    try:
+        e.reset(seed=0)
+        for _ in range(10):
+            e.step(np.array([1.0], dtype=np.float32))
+        rt = e.runtime
+        e.hold()
+        assert rt._commands[0] == tuple(e.task.devices["dxl"].safe_command())
+        t_hold = rt.now()
+        obs, info = e.resume()
+        assert rt.now() == pytest.approx(t_hold + 0.04)  # one cycle passes, still held
+        assert e.observation_space.contains(obs)
+        assert info["paused_s"] == pytest.approx(0.0)  # no simulated time passes in the update
+        assert info["packet_age"]["dxl"] == pytest.approx(0.0)
+        # The episode goes on to its full length: the pause took no step.
+        steps = 10
+        while True:
+            *_, term, trunc, info = e.step(np.array([0.0], dtype=np.float32))
+            steps += 1
+            if term or trunc:
+                break
+        assert steps == 50 and info["reason"] == "time limit"
+    finally:
+        e.close()
+
+
+def test_hold_needs_an_episode_in_progress():
+    e = TimedEnv(load_task("dxl_reacher"))
+    try:
+        with pytest.raises(RuntimeError, match="hold"):
+            e.hold()
+    finally:
+        e.close()
