@@ -165,13 +165,14 @@ def test_taskforge_run_on_the_wall_clock(tmp_path):
     with open(run_dir / "episodes.csv", newline="") as f:
         rows = list(csv.reader(f))
     assert rows[0] == list(EPISODE_COLUMNS)
-    assert len(rows) == 3, rows  # 120 steps: two 50-step episodes finish, the third does not
+    assert len(rows) == 4, rows  # 120 steps: the third episode is finished, not cut
     episodes = [dict(zip(rows[0], r)) for r in rows[1:]]
-    assert [e["length"] for e in episodes] == ["50", "50"]
+    assert [e["length"] for e in episodes] == ["50", "50", "50"]
     assert all(e["reason"] == "time limit" and math.isfinite(float(e["return"]))
                for e in episodes)
     timing = json.loads((run_dir / "timing.json").read_text())
-    assert timing["steps"] == 120
+    assert timing["steps"] == 150
+    assert all(float(e["wall_time_s"]) > 0 for e in episodes)  # the wall clock keeps wall time
     assert timing["action_cycle_ms"] == pytest.approx(40.0)
     assert timing["devices"]["dxl"]["ok"] > 0
     assert abs(timing["mean_cycle_ms"] - 40.0) < 5.0
