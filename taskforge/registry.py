@@ -45,6 +45,7 @@ _BUILTIN_MODULES = (
     "taskforge.agents.scripted",
     "taskforge.agents.create2",
     "taskforge.agents.sb3",
+    "taskforge.agents.soft_q",
 )
 
 

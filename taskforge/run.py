@@ -103,6 +103,7 @@ def prepare(cfg, choices: dict | None = None) -> Prepared:
         raise ConfigError("agent.type", "the name of a registered agent", hint="missing")
     agent_cls = REGISTRY.get("agent", agent_type, "agent.type")
     agent_params = build_params(agent_cls.Params, agent_cfg, "agent", reserved=("type",))
+    agent_cls.validate(agent_params, agent_spec(TimedEnv(task, clock=params.clock)), "agent")
     config = OmegaConf.to_container(cfg, resolve=True)
     return Prepared(params, task, agent_cls, agent_params, config, dict(choices or {}))
 

@@ -89,6 +89,12 @@ class Agent(abc.ABC):
         for the next step; scripted agents that drive a device in its own terms use it."""
         return {}
 
+    @classmethod
+    def validate(cls, params: Any, spec: AgentSpec, path: str = "agent") -> None:
+        """Check ``params`` against the task of ``spec`` without building anything (what
+        ``taskforge check`` and a run do before any device is opened); ConfigError naming the
+        key path. Learners resolve their hyper-parameters here."""
+
     # -- learners (see the module docstring); scripted agents keep these defaults ----------
     def update_due(self) -> bool:
         """A learning update is due now (checked after each step)."""

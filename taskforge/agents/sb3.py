@@ -130,15 +130,22 @@ class _SB3Agent(Agent):
 
     def __init__(self, params: Any, spec: AgentSpec, *, seed: int, path: str = "agent"):
         super().__init__(params, spec, seed=seed, path=path)
-        self._values, self._label = resolve_hyperparameters(self.algorithm, params, spec, path)
-        self._check(path)
+        self._values, self._label = self.validate(params, spec, path)
         torch_threads(params.threads)
         self._scale = ObsScaler(spec.observation_space, params.normalize_obs)
         self.model = self._build(seed)
         self._collector = _logger(self.model)
         self._pending: tuple | None = None
 
-    def _check(self, path: str) -> None:
+    @classmethod
+    def validate(cls, params: Any, spec: AgentSpec, path: str = "agent"):
+        """Resolve the hyper-parameters and check them together; returns (values, label)."""
+        values, label = resolve_hyperparameters(cls.algorithm, params, spec, path)
+        cls._check(values, params, path)
+        return values, label
+
+    @staticmethod
+    def _check(values: dict, params: Any, path: str) -> None:
         """Cross-field checks of the resolved values (ConfigError at ``path``)."""
 
     def _build(self, seed: int):
@@ -294,11 +301,11 @@ class PPOAgent(_OnPolicy):
     Params = PPOParams
     algorithm = "PPO"
 
-    def _check(self, path: str) -> None:
-        v = self._values
-        if v["opt_batch_size"] > v["batch_size"]:
-            raise ConfigError(f"{path}.opt_batch_size", f"at most batch_size ({v['batch_size']})",
-                              v["opt_batch_size"])
+    @staticmethod
+    def _check(values: dict, params: Any, path: str) -> None:
+        if values["opt_batch_size"] > values["batch_size"]:
+            raise ConfigError(f"{path}.opt_batch_size", f"at most batch_size "
+                              f"({values['batch_size']})", values["opt_batch_size"])
 
     def _build(self, seed: int):
         from stable_baselines3 import PPO
@@ -346,10 +353,11 @@ class DDPGAgent(_SB3Agent):
         self._noise = np.zeros(spec.action_space.shape, dtype=np.float64)
         self._steps = 0
 
-    def _check(self, path: str) -> None:
-        if self.params.learning_starts < self._values["batch_size"]:
+    @staticmethod
+    def _check(values: dict, params: Any, path: str) -> None:
+        if params.learning_starts < values["batch_size"]:
             raise ConfigError(f"{path}.learning_starts", f"at least batch_size "
-                              f"({self._values['batch_size']})", self.params.learning_starts)
+                              f"({values['batch_size']})", params.learning_starts)
 
     def _build(self, seed: int):
         from stable_baselines3 import DDPG

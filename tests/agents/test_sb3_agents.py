@@ -210,3 +210,28 @@ def _spec():
 
 def _flat(agent) -> torch.Tensor:
     return torch.cat([p.detach().reshape(-1) for p in agent.model.policy.parameters()])
+
+
+def test_taskforge_check_resolves_the_hyperparameters_before_any_device_opens():
+    with pytest.raises(ConfigError, match=r"^agent\.opt_batch_size"):
+        prepare(load_config(["agent=ppo", "agent.batch_size=256", "agent.opt_batch_size=512"]))
+    with pytest.raises(ConfigError, match=r"^agent\.u_gamma"):
+        prepare(load_config(["agent=soft_q", "agent.gamma=0.9", "agent.u_gamma=0.2"]))
+
+
+LEARNERS = {**SHORT, "soft_q": ["agent.learning_starts=100", "agent.batch_size=32"]}
+
+
+@pytest.mark.parametrize("name", sorted(LEARNERS))
+def test_a_run_extended_from_its_checkpoint_equals_one_run_straight_through(tmp_path, name):
+    """Everything the agent needs (weights, optimizers, buffers, every RNG) is in the
+    checkpoint: stopping at 300 steps and resuming to 600 gives the same episodes."""
+    from taskforge.run import resume_config
+
+    train(tmp_path / "whole", name, *LEARNERS[name], steps=600)
+    train(tmp_path / "part", name, *LEARNERS[name], steps=300)
+    cfg, choices = resume_config(tmp_path / "part", ["steps=600"])
+    summary = execute(prepare(cfg, choices), tmp_path / "part", resume=True)
+    assert summary["status"] == "completed"
+    assert (tmp_path / "part" / "episodes.csv").read_bytes() == \
+        (tmp_path / "whole" / "episodes.csv").read_bytes()
