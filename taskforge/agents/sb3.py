@@ -63,30 +63,33 @@ from taskforge.registry import register
 
 # -- params ---------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class PPOParams(StudyParams):
-    step_size: float | None = param(None, gt=0.0, doc="Adam learning rate")
-    opt_batch_size: int | None = param(None, ge=2, doc="minibatch size of the optimization")
+class OnPolicyParams(StudyParams):
+    """What PPO and TRPO share: GAE's lambda (in three forms, like gamma), the Gaussian
+    policy's initial spread."""
+
     lam: float | None = param(None, ge=0.0, le=1.0, doc="GAE lambda, directly")
     c_lambda: float | None = param(None, gt=0.0, doc="lambda = 1 - 1/(c_lambda N)")
     u_lambda: float | None = param(None, ge=0.0, le=1.0, doc="unit draw of c_lambda")
-    n_epochs: int = param(10, ge=1, doc="passes over each batch (OpenAI Baselines: 10)")
-    clip_range: float = param(0.2, gt=0.0, doc="PPO's clipping parameter")
-    ent_coef: float = param(0.0, ge=0.0)
     log_std_init: float = param(0.0, doc="initial log standard deviation of the policy")
 
 
 @dataclass(frozen=True)
-class TRPOParams(StudyParams):
+class PPOParams(OnPolicyParams):
+    step_size: float | None = param(None, gt=0.0, doc="Adam learning rate")
+    opt_batch_size: int | None = param(None, ge=2, doc="minibatch size of the optimization")
+    n_epochs: int = param(10, ge=1, doc="passes over each batch (OpenAI Baselines: 10)")
+    clip_range: float = param(0.2, gt=0.0, doc="PPO's clipping parameter")
+    ent_coef: float = param(0.0, ge=0.0)
+
+
+@dataclass(frozen=True)
+class TRPOParams(OnPolicyParams):
     vf_step_size: float | None = param(None, gt=0.0, doc="value function's Adam rate")
     delta_kl: float | None = param(None, gt=0.0, doc="trust region: the KL step size")
-    lam: float | None = param(None, ge=0.0, le=1.0, doc="GAE lambda, directly")
-    c_lambda: float | None = param(None, gt=0.0, doc="lambda = 1 - 1/(c_lambda N)")
-    u_lambda: float | None = param(None, ge=0.0, le=1.0, doc="unit draw of c_lambda")
     vf_minibatch: int = param(64, ge=1, doc="value-function minibatch (Baselines: 64)")
     vf_iters: int = param(5, ge=1, doc="value-function epochs per batch (Baselines: 5)")
     cg_max_steps: int = param(10, ge=1, doc="conjugate-gradient iterations (Baselines: 10)")
     cg_damping: float = param(0.1, ge=0.0)
-    log_std_init: float = param(0.0, doc="initial log standard deviation of the policy")
 
 
 @dataclass(frozen=True)
