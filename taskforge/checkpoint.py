@@ -53,24 +53,51 @@ def write_checkpoint(run_dir: Path, counters: Counters, save_agent: Callable[[Pa
         shutil.rmtree(tmp)
     (tmp / "agent").mkdir(parents=True)
     save_agent(tmp / "agent")
-    _write_text(tmp / "state.json", json.dumps(asdict(counters), indent=1))
+    write_text(tmp / "state.json", json.dumps(asdict(counters), indent=1))
+    _sync_tree(tmp)
     final = root / name
     if final.exists():  # the same step count again (a resume that finished nothing new)
         shutil.rmtree(final)
     os.replace(tmp, final)
-    _write_text(root / LATEST, name + "\n")
+    write_text(root / LATEST, name + "\n")
     _prune(root, keep, name)
     return final
 
 
 def latest_checkpoint(run_dir: Path) -> tuple[Path, Counters] | None:
-    """The newest complete checkpoint of ``run_dir`` and its counters, or None."""
-    pointer = run_dir / CHECKPOINTS / LATEST
+    """The newest complete checkpoint of ``run_dir`` and its counters, or None. If the
+    ``latest`` pointer names a checkpoint that is gone or unreadable, the newest readable
+    ``step-*`` directory is used instead."""
+    root = run_dir / CHECKPOINTS
+    pointer = root / LATEST
     if not pointer.exists():
         return None
-    path = run_dir / CHECKPOINTS / pointer.read_text().strip()
-    data = json.loads((path / "state.json").read_text())
-    return path, Counters.from_dict(data)
+    named = root / pointer.read_text().strip()
+    kept = sorted((p for p in root.glob("step-*") if p.is_dir()), reverse=True)
+    for path in [named, *kept]:
+        try:
+            data = json.loads((path / "state.json").read_text())
+        except (OSError, ValueError):
+            continue
+        return path, Counters.from_dict(data)
+    from taskforge.errors import ConfigError
+
+    raise ConfigError("resume", f"a readable checkpoint under {root}", pointer.read_text().strip())
+
+
+def _sync_tree(root: Path) -> None:
+    """fsync every file below ``root`` and the directories themselves."""
+    for path in sorted(root.rglob("*"), key=lambda q: len(q.parts), reverse=True):
+        _fsync(path)
+    _fsync(root)
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def _prune(root: Path, keep: int, current: str) -> None:
@@ -83,7 +110,7 @@ def _prune(root: Path, keep: int, current: str) -> None:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _write_text(path: Path, text: str) -> None:
+def write_text(path: Path, text: str) -> None:
     """Replace ``path`` atomically with ``text`` (written and synced under a temporary name)."""
     tmp = path.with_name(path.name + ".tmp")
     with tmp.open("w") as fh:
@@ -95,7 +122,7 @@ def _write_text(path: Path, text: str) -> None:
 
 def write_json(path: Path, data: dict) -> None:
     """``path`` replaced atomically with ``data`` as JSON."""
-    _write_text(path, json.dumps(data, indent=2, default=str))
+    write_text(path, json.dumps(data, indent=2, default=str))
 
 
 def truncate_episodes(csv_path: Path, episodes: int, columns: tuple[str, ...]) -> int:
@@ -108,10 +135,16 @@ def truncate_episodes(csv_path: Path, episodes: int, columns: tuple[str, ...]) -
         return 0
     with csv_path.open(newline="") as fh:
         text = fh.read()
-    lines = text.splitlines(keepends=True)
-    if lines and not lines[-1].endswith("\n"):
-        lines = [*lines[:-1], lines[-1] + "\n"]  # a row cut by the kill: discarded below
-    head, body = lines[:1] or [",".join(columns) + "\n"], lines[1:]
+    lines = [line + "\n" for line in text.split("\n")]  # rows end in \n, nothing else
+    if lines[-1] == "\n":
+        lines.pop()  # the file ended with a complete row
+    head, body = lines[:1] or [",".join(columns) + "\n"], lines[1:]  # a cut row: discarded
+    if len(body) < episodes:
+        from taskforge.errors import ConfigError
+
+        raise ConfigError(str(csv_path), f"at least the checkpoint's {episodes} episode rows",
+                          f"{len(body)} rows", hint="the file lost rows the checkpoint counts; "
+                          "restore it from a backup, or start the run again")
     keep, extra = body[:episodes], body[episodes:]
     if extra:
         discarded = csv_path.with_name("episodes.discarded.csv")
@@ -120,5 +153,5 @@ def truncate_episodes(csv_path: Path, episodes: int, columns: tuple[str, ...]) -
             if new:
                 fh.write(head[0])
             fh.writelines(extra)
-    _write_text(csv_path, "".join(head + keep))
+    write_text(csv_path, "".join(head + keep))
     return len(extra)

@@ -86,6 +86,8 @@ def _resume(args: list[str]) -> int:
     from taskforge.hydra_app import report_end
     from taskforge.run import execute, prepare, resume_config
 
+    if any(a in ("-m", "--multirun") for a in args):
+        raise ConfigError("arguments", "no -m with resume= (a resume continues one run)", "-m")
     target = next(a for a in args if a.startswith("resume=")).partition("=")[2]
     run_dir = Path(target)
     cfg, choices = resume_config(run_dir, _overrides(args))

@@ -189,10 +189,11 @@ class TimedEnv(gym.Env):
         return obs, reward, terminated, truncated, info
 
     def hold(self) -> None:
-        """Hold every device in its safe command: the start of a learning-update pause. The
-        episode stays open; :meth:`resume` ends the pause."""
-        if self._done:
-            raise RuntimeError("hold() needs an episode in progress")
+        """Hold every device in its safe command: the start of a learning-update pause. An
+        episode in progress stays open; :meth:`resume` ends the pause (after an episode's
+        end, the next ``reset`` does)."""
+        if self._runtime is None:
+            raise RuntimeError("hold() needs a reset env")
         self._hold_all(self._safes)
         self._held_at = self._runtime.now()
 
@@ -209,6 +210,7 @@ class TimedEnv(gym.Env):
         rt.check()
         st.now = rt.now()
         st.capture()
+        st.action = list(self._zero)  # what the robot did last: it was held, not the action
         return self._observe(st), {"packet_age": self._ages(st),
                                    "paused_s": pause_end - self._held_at}
 

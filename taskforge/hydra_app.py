@@ -1,7 +1,9 @@
 """The Hydra application behind ``taskforge run`` (single runs and ``-m`` multirun sweeps).
 
 Each job validates its config first (a ConfigError exits the job with status 2 and one line),
-then runs in Hydra's output directory for the job, which becomes the run directory.
+then runs in Hydra's output directory for the job, which becomes the run directory. In a
+multirun, a job that fails prints its one line, leaves it in ``error.txt`` in its directory, and
+the sweep goes on (the report lists it); Ctrl-C stops the sweep.
 """
 
 from __future__ import annotations
@@ -19,20 +21,24 @@ from taskforge.errors import ConfigError, TaskforgeError
 @hydra.main(config_path="pkg://taskforge.conf", config_name="config", version_base=None)
 def _job(cfg: DictConfig) -> float | None:
     from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
 
     from taskforge.run import execute, prepare
 
+    hc = HydraConfig.get()
+    run_dir = Path(hc.runtime.output_dir)
     try:
-        hc = HydraConfig.get()
         prep = prepare(cfg, choices=dict(hc.runtime.choices))
-        run_dir = Path(hc.runtime.output_dir)
         summary = execute(prep, run_dir)
-    except ConfigError as exc:
-        print(f"taskforge: error: {exc}", file=sys.stderr)
-        sys.exit(2)
     except TaskforgeError as exc:
-        print(f"taskforge: error: {exc}", file=sys.stderr)
-        sys.exit(1)
+        code = 2 if isinstance(exc, ConfigError) else 1
+        if hc.mode != RunMode.MULTIRUN:
+            print(f"taskforge: error: {exc}", file=sys.stderr)
+            sys.exit(code)
+        print(f"taskforge: error: job {hc.job.num} ({run_dir}): {exc}", file=sys.stderr)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "error.txt").write_text(f"{exc}\n")
+        return None
     return report_end(summary)
 
 

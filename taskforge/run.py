@@ -39,6 +39,7 @@ from __future__ import annotations
 import csv
 import json
 import logging
+import os
 import signal
 import threading
 import time
@@ -55,6 +56,7 @@ from taskforge.checkpoint import (
     truncate_episodes,
     write_checkpoint,
     write_json,
+    write_text,
 )
 from taskforge.compose import Task, compose_task
 from taskforge.config import RunParams, run_params
@@ -174,10 +176,13 @@ class _Timing:
 
 class _StopFlag:
     """SIGINT / SIGTERM set the flag (the run ends its episode, checkpoints and returns); a
-    second signal raises KeyboardInterrupt. Installed only in the main thread."""
+    second signal raises KeyboardInterrupt, except during the teardown (``teardown = True``:
+    the files and the robot's safe state are being written; signals are only recorded).
+    Installed only in the main thread."""
 
     def __init__(self) -> None:
         self.signal: int | None = None
+        self.teardown = False
         self._saved: dict[int, Any] = {}
 
     def __enter__(self) -> _StopFlag:
@@ -187,9 +192,9 @@ class _StopFlag:
         return self
 
     def _handle(self, signum, frame) -> None:
-        if self.signal is not None:
+        if self.signal is not None and not self.teardown:
             raise KeyboardInterrupt
-        self.signal = signum
+        self.signal = self.signal or signum
 
     def __exit__(self, *exc) -> None:
         for sig, handler in self._saved.items():
@@ -199,14 +204,16 @@ class _StopFlag:
 class _Run:
     """The state of one run segment (a fresh run, or a resumed one up to its end)."""
 
-    def __init__(self, prep: Prepared, run_dir: Path, counters: Counters):
+    def __init__(self, prep: Prepared, run_dir: Path, counters: Counters, resume: bool):
         self.prep, self.p, self.dir, self.c = prep, prep.params, run_dir, counters
         self.timing = _Timing(prep.task.timing.action_cycle)
         self.returns: list[float] = _returns(run_dir / "episodes.csv")
         self.t0 = time.monotonic()
         self.clock0 = 0.0
-        self.tb = _tensorboard(run_dir, counters.steps) if prep.params.tensorboard else None
+        self.tb = _tensorboard(run_dir, counters.steps + 1 if counters.segment else 0,
+                               resume) if prep.params.tensorboard else None
         self.status = "running"
+        self.error: str | None = None
         self.agent: Agent | None = None
 
     # -- records ----------------------------------------------------------------------------
@@ -224,6 +231,7 @@ class _Run:
             "mean_return": float(np.mean(r)) if r else None,
             "final_mean_return": float(np.mean(r[-10:])) if r else None,
             "pauses": self.c.pauses, "pause_s": round(self.c.pause_s, 6),
+            **({"error": self.error} if self.error else {}),
         }
 
     def write_run_json(self) -> None:
@@ -257,33 +265,32 @@ def execute(prep: Prepared, run_dir: Path, *, resume: bool = False) -> dict:
     study's performance measure), ``status`` and the timing summary also in ``timing.json``."""
     run_dir.mkdir(parents=True, exist_ok=True)
     counters = _start_files(prep, run_dir, resume)
-    run = _Run(prep, run_dir, counters)
+    run = _Run(prep, run_dir, counters, resume)
     handler = logging.FileHandler(run_dir / "run.log")
     handler.setFormatter(logging.Formatter("%(message)s"))
     log.addHandler(handler)
     events.addHandler(handler)
     events.setLevel(logging.INFO)
     env = TimedEnv(prep.task, clock=prep.params.clock)
-    try:
-        with _StopFlag() as stop:
+    with _StopFlag() as stop:
+        try:
             _run(run, env, stop, resume)
-    except BaseException as exc:  # the figures of a failed run matter most: write them too
-        run.status = f"failed: {type(exc).__name__}: {exc}"
-        log.error("run %s", run.status)
-        raise
-    finally:
-        env.close()
-        summary = run.timing.summary()
-        summary.update(outcome=run.status, pauses=_pause_summary(run.c),
-                       devices=dict(env.last_telemetry))
-        (run_dir / "timing.json").write_text(json.dumps(summary, indent=2))
-        if run.status.startswith("failed"):
-            run.status = "failed"
-        run.write_run_json()
-        run.close()
-        log.removeHandler(handler)
-        events.removeHandler(handler)
-        handler.close()
+        except BaseException as exc:  # the figures of a failed run matter most: write them too
+            run.status, run.error = "failed", f"{type(exc).__name__}: {exc}"
+            events.error("run failed: %s", run.error)
+            raise
+        finally:
+            stop.teardown = True
+            env.close()
+            summary = run.timing.summary()
+            summary.update(outcome=run.status, pauses=_pause_summary(run.c),
+                           devices=dict(env.last_telemetry))
+            (run_dir / "timing.json").write_text(json.dumps(summary, indent=2))
+            run.write_run_json()
+            run.close()
+            log.removeHandler(handler)
+            events.removeHandler(handler)
+            handler.close()
     mean = float(np.mean(run.returns)) if run.returns else None
     return {"episodes": run.c.episodes, "mean_return": mean, "status": run.status,
             "timing": summary, "run_dir": str(run_dir)}
@@ -297,6 +304,7 @@ def _start_files(prep: Prepared, run_dir: Path, resume: bool) -> Counters:
         with (run_dir / "episodes.csv").open("w", newline="") as fh:
             csv.writer(fh).writerow(EPISODE_COLUMNS)
         return Counters()
+    _write_config(prep.config, run_dir / "config.yaml")  # a new steps= lasts past a kill
     found = latest_checkpoint(run_dir)
     counters = found[1] if found else Counters()
     moved = truncate_episodes(run_dir / "episodes.csv", counters.episodes, EPISODE_COLUMNS)
@@ -313,7 +321,7 @@ def _run(run: _Run, env: TimedEnv, stop: _StopFlag, resume: bool) -> None:
     agent = run.prep.agent_cls(run.prep.agent_params, agent_spec(env), seed=p.seed)
     run.agent = agent
     found = latest_checkpoint(run.dir) if resume else None
-    if found and agent.learns:
+    if found:
         agent.load(found[0] / "agent")
     run.write_run_json()
     bar = _progress(p, run.c.steps)
@@ -332,32 +340,36 @@ def _segment_seed(seed: int, segment: int) -> int:
 def _loop(run: _Run, env: TimedEnv, agent: Agent, stop: _StopFlag, bar) -> None:
     """Episodes until ``steps`` (see the module docstring); one row per finished episode."""
     p, c = run.p, run.c
+    if c.steps >= p.steps or stop.signal is not None:  # a resume with nothing left to do
+        run.status = "completed" if stop.signal is None else INTERRUPTED
+        events.info("nothing to run: %d steps done of %d", c.steps, p.steps)
+        return
     limit = p.steps + run.prep.task.timing.steps
     next_ckpt = (c.steps // p.checkpoint_every + 1) * p.checkpoint_every
     with (run.dir / "episodes.csv").open("a", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=EPISODE_COLUMNS)
-        obs, info = _reset(run, env, agent, _segment_seed(p.seed, c.segment))
-        run.clock0 = env.runtime.now()
+        obs, info = _segment_reset(run, env, agent)
         ep_return, ep_len, steps = 0.0, 0, c.steps
         while True:
             action = agent.act(obs, info)
             for device, command in agent.commands().items():
                 env.command(device, command)
             obs, reward, term, trunc, info = env.step(action)
-            agent.observe(obs, action, reward, term, trunc, info)
-            run.timing.add(info)
             steps, ep_return, ep_len = steps + 1, ep_return + reward, ep_len + 1
-            done = term or trunc
             reason = info.get("reason") or ""
-            if not done and (stop.signal is not None or steps >= limit):
-                env.hold()  # the robot stops now; the episode ends here
-                done, reason = True, INTERRUPTED if stop.signal is not None else "end of run"
-            paused = agent.update_due()
-            if paused:
+            if not (term or trunc) and (stop.signal is not None or steps >= limit):
+                env.hold()  # the run cuts the episode here: the robot stops now
+                trunc, reason = True, INTERRUPTED if stop.signal is not None else "end of run"
+            agent.observe(obs, action, reward, term, trunc, info)  # a cut bootstraps
+            run.timing.add(info)
+            done = term or trunc
+            if agent.update_due():
                 _pause(run, env, agent, steps)
-            if not done:
-                if paused:
+                if not done and stop.signal is not None:  # stopped during the update
+                    done, reason = True, INTERRUPTED  # the robot is still held
+                elif not done:
                     obs, info = env.resume()
+            if not done:
                 continue
             c.steps, c.episodes = steps, c.episodes + 1
             _finish_episode(run, env, writer, fh, ep_return, ep_len, reason, info)
@@ -367,19 +379,37 @@ def _loop(run: _Run, env: TimedEnv, agent: Agent, stop: _StopFlag, bar) -> None:
             ep_return, ep_len = 0.0, 0
             final = stop.signal is not None or steps >= p.steps
             if final or steps >= next_ckpt:
+                _sync(fh)
                 _fold_clock(run, env)
                 run.checkpoint()
                 next_ckpt = (steps // p.checkpoint_every + 1) * p.checkpoint_every
                 if final:
                     break
-                obs, info = _reset(run, env, agent, _segment_seed(p.seed, c.segment))
-                run.clock0 = env.runtime.now()
+                obs, info = _segment_reset(run, env, agent)
             else:
                 obs, info = _reset(run, env, agent, None)
     run.status = INTERRUPTED if stop.signal is not None else "completed"
     if stop.signal is not None:
         log.warning("interrupted by %s at step %d; resume with: taskforge run resume=%s",
                     signal.Signals(stop.signal).name, c.steps, run.dir)
+
+
+def _segment_reset(run: _Run, env: TimedEnv, agent: Agent):
+    """The reset that starts a segment: seeded from (seed, checkpoint index); on the simulated
+    clock the simulators restart at time 0, so the segment's clock time counts from there."""
+    before = env.runtime.now() if env._runtime is not None else None
+    obs, info = _reset(run, env, agent, _segment_seed(run.p.seed, run.c.segment))
+    if env.clock == "sim":
+        run.clock0 = 0.0
+    else:
+        run.clock0 = env.runtime.now() if before is None else before
+    return obs, info
+
+
+def _sync(fh) -> None:
+    """Episode rows on disk before the checkpoint that counts them (a power cut keeps both)."""
+    fh.flush()
+    os.fsync(fh.fileno())
 
 
 def _reset(run: _Run, env: TimedEnv, agent: Agent, seed: int | None):
@@ -398,9 +428,8 @@ def _fold_clock(run: _Run, env: TimedEnv) -> None:
 
 
 def _pause(run: _Run, env: TimedEnv, agent: Agent, steps: int) -> None:
-    """A learning-update pause: hold the robot, update, log the pause and the losses."""
-    if not env._done:
-        env.hold()
+    """A learning-update pause: hold the robot safe, update, log the pause and the losses."""
+    env.hold()
     t = time.monotonic()
     agent.update()
     dt = time.monotonic() - t
@@ -415,7 +444,7 @@ def _pause(run: _Run, env: TimedEnv, agent: Agent, steps: int) -> None:
 def _finish_episode(run: _Run, env: TimedEnv, writer, fh, ep_return: float, ep_len: int,
                     reason: str, info: dict) -> None:
     c, p = run.c, run.p
-    run.returns.append(ep_return)
+    run.returns.append(round(ep_return, 6))  # as episodes.csv has it: a resume reads those
     if reason and reason != "time limit":
         log.warning("episode %d ended: %s", c.episodes, reason)
     wall = "" if p.clock == "sim" else round(c.wall_s + time.monotonic() - run.t0, 4)
@@ -453,11 +482,12 @@ def _returns(csv_path: Path) -> list[float]:
         return [float(r["return"]) for r in csv.DictReader(fh)]
 
 
-def _tensorboard(run_dir: Path, purge_step: int):
-    """A TensorBoard writer; on a resume, events after the checkpoint's step are dropped."""
+def _tensorboard(run_dir: Path, purge_step: int, resume: bool):
+    """A TensorBoard writer; on a resume, the events the dead process wrote after its
+    checkpoint (steps from ``purge_step``) are dropped."""
     from torch.utils.tensorboard import SummaryWriter
 
-    return SummaryWriter(str(run_dir / "tb"), purge_step=purge_step or None)
+    return SummaryWriter(str(run_dir / "tb"), purge_step=purge_step if resume else None)
 
 
 def _progress(p: RunParams, initial: int):
@@ -471,7 +501,7 @@ def _write_config(config: dict, path: Path) -> None:
     from omegaconf import OmegaConf
 
     clean = {k: v for k, v in config.items() if k != "hydra"}
-    path.write_text(OmegaConf.to_yaml(OmegaConf.create(clean)))
+    write_text(path, OmegaConf.to_yaml(OmegaConf.create(clean)))
 
 
 def resume_config(run_dir: Path, overrides: list[str]):

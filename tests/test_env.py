@@ -156,10 +156,23 @@ def test_a_learning_pause_holds_the_device_and_resumes_with_a_fresh_cycle():
         e.close()
 
 
-def test_hold_needs_an_episode_in_progress():
+def test_hold_needs_a_reset_env():
     e = TimedEnv(load_task("dxl_reacher"))
     try:
         with pytest.raises(RuntimeError, match="hold"):
             e.hold()
+    finally:
+        e.close()
+
+
+def test_after_a_pause_the_previous_action_is_the_held_one():
+    e = TimedEnv(load_task("dxl_reacher"))
+    try:
+        e.reset(seed=0)
+        obs, *_ = e.step(np.array([0.7], dtype=np.float32))
+        assert obs[e.layout["previous_action"][0]] == pytest.approx(0.7)
+        e.hold()
+        obs, _ = e.resume()
+        assert obs[e.layout["previous_action"][0]] == 0.0
     finally:
         e.close()

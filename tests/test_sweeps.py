@@ -75,3 +75,18 @@ def test_the_quickstart_trains_ppo_beside_the_scripted_pid():
     assert params == {"agent": "ppo,pid"}
     assert cfg.task.name == "DXL-Reacher"
     assert cfg.hydra.launcher.n_jobs == 2
+
+
+def test_a_failing_job_does_not_stop_the_sweep(tmp_path):
+    sweep = tmp_path / "sweep"
+    proc = subprocess.run([sys.executable, "-m", "taskforge.cli", "run", "-m", "agent=ppo",
+                           "agent.batch_size=256", "agent.opt_batch_size=512,64", "steps=100",
+                           "progress=false", "tensorboard=false", f"hydra.sweep.dir={sweep}"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "taskforge: error: job 0" in proc.stderr and "agent.opt_batch_size" in proc.stderr
+    assert "agent.opt_batch_size" in (sweep / "0_dxl_reacher_ppo" / "error.txt").read_text()
+    meta = json.loads((sweep / "1_dxl_reacher_ppo" / "run.json").read_text())
+    assert meta["status"] == "completed"
+    with (sweep / "report" / "runs.csv").open(newline="") as fh:
+        assert len(list(csv.DictReader(fh))) == 1

@@ -104,10 +104,19 @@ class Agent(abc.ABC):
         """Run the due learning update (the robot is held safe meanwhile)."""
 
     def save(self, directory: Path) -> None:
-        """Write the whole agent state into ``directory`` (exists, empty)."""
+        """Write the whole agent state into ``directory`` (exists, empty). Here: the random
+        generator's state (what a scripted agent has); learners save everything they have."""
+        import json
+
+        (directory / "rng.json").write_text(json.dumps(self.rng.bit_generator.state))
 
     def load(self, directory: Path) -> None:
         """Restore the state :meth:`save` wrote."""
+        import json
+
+        path = directory / "rng.json"
+        if path.exists():
+            self.rng.bit_generator.state = json.loads(path.read_text())
 
     def hyperparameters(self) -> dict[str, Any]:
         """The resolved hyper-parameters, in the study's names."""

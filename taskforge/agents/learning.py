@@ -5,9 +5,12 @@ Resolution order of a learner's hyper-parameters (:func:`resolve_hyperparameters
 
 1. the algorithm's defaults (:data:`DEFAULTS`, common library defaults, not from the study);
 2. one configuration of the study's search, if the agent names one: ``paper_config: k`` (the
-   study's own k-th of 30, ``conf/search/paper_search_configs.json``) or ``search_draw: k`` (the
-   k-th configuration freshly drawn from ``search_seed``), mapped to the composed task (episode
-   length ``N`` for gamma and lambda, observation and action sizes for the 100,000-weight cap);
+   study's own k-th of 30, ``conf/search/paper_search_configs.json``, as the study ran it: only
+   gamma and lambda are mapped, from the task's episode length ``N``; its network sizes were
+   capped for the study's two tasks and may exceed 100,000 weights on a task with more
+   observations) or ``search_draw: k`` (the k-th configuration freshly drawn from
+   ``search_seed``, mapped to the composed task: ``N`` for gamma and lambda, the observation and
+   action sizes for the 100,000-weight cap);
 3. every hyper-parameter the agent's YAML sets explicitly (``None`` = not set).
 
 Discounts take one of three forms: ``gamma`` directly, ``c_gamma`` (``gamma = 1 - 1/(c N)``) or

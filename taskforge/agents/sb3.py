@@ -398,7 +398,7 @@ class DDPGAgent(_SB3Agent):
             [{"TimeLimit.truncated": bool(truncated and not terminated)}])
         self._steps += 1
         self.model.num_timesteps += 1
-        if self._steps >= self.params.learning_starts:
+        if self._steps > self.params.learning_starts:  # as stable-baselines3: strictly after
             self.model.train(gradient_steps=1, batch_size=int(self._values["batch_size"]))
 
     def _extra_state(self) -> dict:
