@@ -194,7 +194,12 @@ def _pair(obs: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
 
 # -- the replay buffer -----------------------------------------------------------------------
 class ReplayBuffer:
-    """A numpy ring buffer of transitions (observations already scaled)."""
+    """A numpy ring buffer of transitions (observations already scaled).
+
+    Not stable-baselines3's ``ReplayBuffer``: that one samples with numpy's global RNG and
+    stores timeouts apart from dones; this one samples with the agent's own generator (so a
+    checkpoint restores the sampling exactly, without global state) and stores only what the
+    soft Bellman target needs."""
 
     def __init__(self, capacity: int, obs_dim: int, action_dim: int):
         self.capacity = capacity
