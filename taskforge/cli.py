@@ -59,7 +59,20 @@ def cmd_check(args: list[str]) -> int:
 
     prep = prepare(load_config(_overrides(args)))
     print(describe_task(prep.task))
+    print(describe_agent(prep))
     return 0
+
+
+def describe_agent(prep) -> str:
+    """The agent's lines of ``taskforge check``: its type, and a learner's resolved values."""
+    name = prep.config.get("agent", {}).get("type")
+    algorithm = getattr(prep.agent_cls, "algorithm", None)
+    if prep.resolved is None:
+        return f"agent: {name}"
+    values, label = prep.resolved
+    shown = ", ".join(f"{k}={v:.6g}" if isinstance(v, float) else f"{k}={v}"
+                      for k, v in values.items())
+    return f"agent: {name} ({algorithm}, configuration {label})\n  {shown}"
 
 
 # -- run ------------------------------------------------------------------------------------

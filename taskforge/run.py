@@ -88,6 +88,8 @@ class Prepared:
     config: dict
     #: the config-group choices (task and agent file names), when known
     choices: dict = field(default_factory=dict)
+    #: a learner's resolved hyper-parameters and their configuration label (None: scripted)
+    resolved: tuple[dict, str] | None = None
 
 
 def prepare(cfg, choices: dict | None = None) -> Prepared:
@@ -105,9 +107,11 @@ def prepare(cfg, choices: dict | None = None) -> Prepared:
         raise ConfigError("agent.type", "the name of a registered agent", hint="missing")
     agent_cls = REGISTRY.get("agent", agent_type, "agent.type")
     agent_params = build_params(agent_cls.Params, agent_cfg, "agent", reserved=("type",))
-    agent_cls.validate(agent_params, agent_spec(TimedEnv(task, clock=params.clock)), "agent")
+    resolved = agent_cls.validate(agent_params, agent_spec(TimedEnv(task, clock=params.clock)),
+                                  "agent")
     config = OmegaConf.to_container(cfg, resolve=True)
-    return Prepared(params, task, agent_cls, agent_params, config, dict(choices or {}))
+    return Prepared(params, task, agent_cls, agent_params, config, dict(choices or {}),
+                    resolved)
 
 
 def agent_spec(env: TimedEnv) -> AgentSpec:

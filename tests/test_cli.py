@@ -272,3 +272,10 @@ def test_resume_refuses_to_change_the_seed(tmp_path):
         resume_config(tmp_path, ["resume=x", "seed=3"])
     cfg, _ = resume_config(tmp_path, ["resume=x", "steps=20"])
     assert cfg.steps == 20 and cfg.resume is None
+
+
+def test_check_prints_a_learners_resolved_hyperparameters(capsys):
+    assert main(["check", "agent=trpo", "agent.paper_config=8"]) == 0
+    out = capsys.readouterr().out
+    assert "agent: trpo (TRPO, configuration paper-08)" in out
+    assert "batch_size=512" in out and "delta_kl=0.01882" in out
