@@ -156,7 +156,7 @@ def test_check_section_order(tracker_output):
     heads = [line for line in out.splitlines() if not line.startswith(" ")]
     assert [h.split()[0] for h in heads[1:]] == [
         "timing:", "devices:", "actions", "observations", "rewards", "terminations:", "targets:",
-        "reset:"]
+        "reset:", "agent:"]
 
 
 def test_check_default_task_is_reacher(capsys):
