@@ -186,7 +186,7 @@ def test_check_ignores_hydra_keys(capsys):
         (["check", "task=dxl_reacher", "task.rewards.distance.weight=high"],
          r"task\.rewards\.distance\.weight: expected a number, found 'high'"),
         (["check", "task=nope"],
-         r"task: expected a known task config \([^)]*dxl_reacher, dxl_tracker[^)]*\), "
+         r"task: expected a known task config \([^)]*dxl_reacher, [^)]*dxl_tracker[^)]*\), "
          r"found 'nope'"),
         (["check", "task=dxl_reacher", "task.devices.dxl.rw_cycle=0.003"],
          r"task\.devices\.dxl\.rw_cycle: expected a read-write cycle that divides"),

@@ -380,10 +380,10 @@ def test_broken_plugin_does_not_break_builtins(plugins, monkeypatch):
     def broken():
         raise ImportError("cannot import name 'Device'")
 
-    plugins.add("dxl_x", broken, dist="tf-dxl-x", version="9")
+    plugins.add("dxl_mx65", broken, dist="tf-dxl-x", version="9")  # not a real plugin's name
     with pytest.raises(UnknownNameError, match=r"did you mean 'dxl_mx64'\?.*plugin 'tf-dxl-x' "
                                                r"provides it but failed to load"):
-        REGISTRY.get("device", "dxl_x", "task.devices.arm.type")
+        REGISTRY.get("device", "dxl_mx65", "task.devices.arm.type")
     assert REGISTRY.get("device", "dxl_mx64").__name__ == "DxlMX64"
     assert REGISTRY.get("reward", "abs_distance").__name__ == "AbsDistance"
     assert [f.distribution for f in REGISTRY.failures] == ["tf-dxl-x"]

@@ -207,8 +207,8 @@ class Create2(Device):
             return STOP
         if packet is not None and (packet[self._drop[0]] or packet[self._drop[1]]):
             return STOP
-        if mode == SEEK_DOCK:
-            return command
+        if mode == SEEK_DOCK:  # the robot drives itself; the wheel fields are unused
+            return (SEEK_DOCK, 0.0, 0.0)
         v = self._vmax
         right = float(round(max(-v, min(v, right))))
         left = float(round(max(-v, min(v, left))))

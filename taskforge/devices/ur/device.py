@@ -316,8 +316,8 @@ class UR5(Device):
                 qd = [vmax if c > vmax else (-vmax if c < -vmax else c) for c in qd]
             if not inside:
                 return uc.speedj_command(self._return_speeds(q))
-            if self._speedj_stops_inside(q, v, qd):
-                return uc.speedj_command(qd) if clamped else command
+            if self._speedj_stops_inside(q, v, qd):  # rebuilt: the unused fields are zeros
+                return uc.speedj_command(qd)
             return uc.HOLD
         if mode not in (uc.MOVEJ, uc.SERVOJ) or not 0.0 <= command[uc.T] <= 60.0:
             return uc.STOP  # an unknown mode, or a duration the controller would refuse
@@ -330,7 +330,7 @@ class UR5(Device):
             return self._guard_servo(q, v, goal)
         v1 = self._move_speed(q, v, goal, command[uc.T])
         if self._stop_inside(q, v, v1, self.params.stopj_accel):
-            return command
+            return uc.movej_command(goal, command[uc.T])
         return uc.STOP
 
     def _move_speed(self, q, v, goal, t: float) -> list[float]:
