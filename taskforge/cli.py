@@ -162,8 +162,9 @@ def cmd_sim(args: list[str]) -> int:
     name = args[0]
     if name not in sims:
         from taskforge.errors import UnknownNameError
+        from taskforge.registry import plugin_hint
 
-        raise UnknownNameError("sim", "simulator", name, sims)
+        raise UnknownNameError("sim", "simulator", name, sims, hint=plugin_hint(name, sims))
     target = sims[name]
     module_name, _, attr = target.partition(":")
     module = importlib.import_module(module_name)

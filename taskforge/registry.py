@@ -105,7 +105,17 @@ class Registry:
                 f"{kind} {name!r} is already registered by {existing.origin}",
                 distribution=None if self._origin == BUILTIN else self._origin,
             )
-        self._parts[kind][name] = Entry(kind, name, cls, self._origin)
+        self._parts[kind][name] = Entry(kind, name, cls, self._origin_of(cls))
+
+    def _origin_of(self, cls: type) -> str:
+        """The loading entry point's distribution, else the distribution that installed the
+        class's top-level package (a plugin module imported directly, before any lookup)."""
+        if self._origin != BUILTIN:
+            return self._origin
+        top = cls.__module__.partition(".")[0]
+        find = getattr(md, "packages_distributions", None)
+        dists = find().get(top, []) if find is not None and top != "taskforge" else []
+        return f"{dists[0]} {md.version(dists[0])}" if dists else BUILTIN
 
     # -- lookup -----------------------------------------------------------------------------
     def get(self, kind: str, name: str, path: str = "") -> type:
@@ -119,7 +129,7 @@ class Registry:
             for close in difflib.get_close_matches(name, self._entry_point_names(), cutoff=0.5):
                 self._load_entry_points(close)
         if entry is None:
-            hint = self._failure_hint(name)
+            hint = self._failure_hint(name) or plugin_hint(name, self._parts[kind])
             raise UnknownNameError(path or kind, kind, name, self._parts[kind], hint=hint,
                                    registered=True)
         return entry.cls
@@ -175,6 +185,13 @@ class Registry:
             if f.entry_point == name:
                 return f"plugin {f.distribution!r} provides it but failed to load: {f.error}"
         return ""
+
+
+def plugin_hint(name: str, known) -> str:
+    """For a name that is no typo of a known one: perhaps its plugin is not installed."""
+    if difflib.get_close_matches(name, list(known), n=1, cutoff=0.5):  # as UnknownNameError
+        return ""
+    return "is a plugin that provides it installed?"
 
 
 def _ep_key(ep: md.EntryPoint) -> str:

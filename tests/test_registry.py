@@ -201,9 +201,17 @@ def test_unknown_name_without_close_match_and_without_path():
     reg = Registry()
     reg.add("observation", "good", GoodObs)
     with pytest.raises(UnknownNameError, match=r"^observation: expected a registered observation "
-                                               r"\(good\), found 'zzz'$") as exc:
+                                               r"\(good\), found 'zzz' \(is a plugin that "
+                                               r"provides it installed\?\)$") as exc:
         reg.get("observation", "zzz")
     assert exc.value.suggestion is None
+
+
+def test_a_part_registered_on_import_of_a_plugin_module_names_its_distribution():
+    pytest.importorskip("taskforge_dynamixel2")
+    import taskforge_dynamixel2.device  # noqa: F401  (imported directly, not by a lookup)
+
+    assert REGISTRY.entry("device", "dxl_x").origin.startswith("taskforge-dynamixel2 ")
 
 
 def test_unknown_name_in_empty_kind_says_none():
