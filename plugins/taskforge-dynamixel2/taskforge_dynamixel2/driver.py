@@ -202,8 +202,8 @@ class DxlXDriver(Driver):
             value = units.ma_to_current(float(command[0]), self.model.ma_per_unit,
                                         self.current_limit)
             ack = self._write_field("goal_current", value)
-            if ack is not None and ack.error_number == p2.ERR_ACCESS:
-                self._rearm_watchdog()
+            if ack is not None and ack.error_number == p2.ERR_DATA_RANGE:
+                self._rearm_watchdog()  # the servo's answer while its bus watchdog is expired
         except _PORT_ERRORS as exc:
             self._close_port(ser)
             raise DeviceError(self.port, f"serial port failed: {exc}") from exc
@@ -216,8 +216,9 @@ class DxlXDriver(Driver):
             self.hardware_error = reply.params[0]
 
     def _rearm_watchdog(self) -> None:
-        """Goal Current refused with an access error: the bus watchdog expired (this process
-        stalled). Clear and re-arm it; the next cycle's command goes through."""
+        """Goal Current refused with a Data Range Error: the bus watchdog expired (this process
+        stalled; the goal is always within the Current Limit, so no other range error can come
+        from it). Clear and re-arm it; the next cycle's command goes through."""
         self.stats["watchdog_trips"] += 1
         self._write_field("bus_watchdog", 0)
         if self.watchdog_units:
@@ -273,8 +274,15 @@ class DxlXDriver(Driver):
         cause = "no attempt"
         for _ in range(SETUP_ATTEMPTS):
             status, cause = self._transact(frame, n_params, accept_errors=True)
-            if status is not None:
-                return status
+            if status is None:
+                continue
+            if status.error_number == p2.ERR_CRC:  # our request was corrupted on the way
+                cause = "the servo saw a CRC error"
+                continue
+            if status.error_number == 0 and len(status.params) != n_params:
+                cause = f"{len(status.params)} parameter bytes, not {n_params}"
+                continue
+            return status
         raise DeviceError(self.port, f"id {self.dxl_id} did not answer {what} after "
                           f"{SETUP_ATTEMPTS} tries (last: {cause})")
 

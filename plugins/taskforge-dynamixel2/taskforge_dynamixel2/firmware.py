@@ -261,7 +261,7 @@ class Firmware:
         if None in names or not all(ct.TABLE[n].writable for n in names):
             return p2.ERR_ACCESS
         if self.watchdog_expired and any(n in _GOALS for n in names):
-            return p2.ERR_ACCESS
+            return p2.ERR_DATA_RANGE  # the e-Manual (Bus Watchdog, 98): a Data Range Error
         if self.torque_on and any(ct.TABLE[n].eeprom for n in names):
             return p2.ERR_ACCESS  # EEPROM is locked while torque is on
         first, last = ct.TABLE[names[0]], ct.TABLE[names[-1]]

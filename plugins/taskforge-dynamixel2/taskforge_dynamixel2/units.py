@@ -49,8 +49,10 @@ def current_to_ma(value: int, ma_per_unit: float) -> float:
 
 
 def ma_to_current(ma: float, ma_per_unit: float, limit: int = 32767) -> int:
-    """Nearest current value for ``ma``, saturated at ``+-limit`` units (the Current Limit)."""
-    value = round(ma / ma_per_unit)
+    """The current value for ``ma`` rounded toward zero (so the servo never gets more than the
+    safety filter allowed: 100 mA is 29 units of 3.36 mA, not 30 = 100.8 mA), saturated at
+    ``+-limit`` units (the Current Limit)."""
+    value = math.trunc(ma / ma_per_unit)
     return limit if value > limit else (-limit if value < -limit else value)
 
 

@@ -149,7 +149,7 @@ def test_sim_starts_where_the_task_says_at_rest_in_current_mode():
 def test_sim_goal_current_is_quantized_and_held_by_the_firmware():
     sim = device().make_sim(np.random.default_rng(0))
     sim.step((50.0,), 0.010)
-    assert sim.firmware.field("goal_current") == 15  # round(50 / 3.36)
+    assert sim.firmware.field("goal_current") == 14  # 50 / 3.36 toward zero
     sim.step((-1e6,), 0.010)  # far beyond: saturated at Current Limit (1941), not refused
     assert sim.firmware.field("goal_current") == -1941
 

@@ -124,7 +124,7 @@ def test_exchange_reads_the_state_and_writes_goal_current(server, make_driver):
     driver.open()
     fields = driver.exchange((50.0,))
     assert len(fields) == 7
-    assert server.commands[-1][1] == pytest.approx(15 * MA)  # round(50 / 3.36) = 15 units
+    assert server.commands[-1][1] == pytest.approx(14 * MA)  # 50 / 3.36 toward zero: 14 units
     for _ in range(30):
         fields = driver.exchange((50.0,))
         time.sleep(0.005)
@@ -188,10 +188,10 @@ def test_a_stalled_host_trips_the_bus_watchdog_and_the_driver_rearms_it(server, 
         server.firmware.advance(time.monotonic())
         assert server.firmware.watchdog_expired
     assert server.commands[-1][1] == 0.0
-    driver.exchange((30.0,))  # refused with an access error: the driver re-arms the watchdog
+    driver.exchange((30.0,))  # refused (Data Range Error): the driver re-arms the watchdog
     assert driver.stats["watchdog_trips"] == 1
     driver.exchange((30.0,))
-    assert server.commands[-1][1] == pytest.approx(9 * MA)
+    assert server.commands[-1][1] == pytest.approx(8 * MA)  # 30 / 3.36 toward zero
     assert fw_field(server, "bus_watchdog") == 2
 
 

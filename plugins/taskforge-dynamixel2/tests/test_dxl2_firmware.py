@@ -197,7 +197,7 @@ def test_bus_watchdog_zeroes_the_goal_and_locks_it_until_cleared(fw):
     assert fw.watchdog_expired and fw.goal_current_ma() == 0.0
     assert log[-1] == (0.20, 0.0)
     assert read(fw, "bus_watchdog", 0.21) == 0xFF
-    assert write(fw, "goal_current", 30, 0.21).error_number == p2.ERR_ACCESS
+    assert write(fw, "goal_current", 30, 0.21).error_number == p2.ERR_DATA_RANGE  # e-Manual
     assert write(fw, "bus_watchdog", 0, 0.21).error == 0
     assert write(fw, "goal_current", 30, 0.21).error == 0
 

@@ -1,0 +1,133 @@
+"""Review 2: does the conformance kit (taskforge.testing) fail a broken device?
+
+Each test builds a deliberately broken variant of the plugin's ``dxl_x`` and expects the kit to
+raise AssertionError; today it passes them. Broken device types are registered under review-only
+names and removed again; servers are the kit's own (stopped by it).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("taskforge_dynamixel2")
+
+from taskforge_dynamixel2 import protocol as p2
+from taskforge_dynamixel2.device import DxlX
+from taskforge_dynamixel2.driver import DxlXDriver
+
+from taskforge import testing
+from taskforge.registry import REGISTRY
+
+_PLUGIN_TESTS = (Path(__file__).resolve().parents[2] / "plugins" / "taskforge-dynamixel2"
+                 / "tests")
+
+
+def _plugin_contract():
+    """The plugin's own tests/test_dxl2_conformance.py (its config and serve_observed hook)."""
+    spec = importlib.util.spec_from_file_location(
+        "_review2_dxl2_conformance", _PLUGIN_TESTS / "test_dxl2_conformance.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture
+def register():
+    added = []
+
+    def add(name, cls):
+        REGISTRY.load_builtins()
+        REGISTRY.add("device", name, cls)
+        added.append(name)
+
+    yield add
+    for name in added:
+        REGISTRY._parts["device"].pop(name, None)
+
+
+# -- a driver that never commands the safe state ---------------------------------------------------
+class NoSafeDriver(DxlXDriver):
+    def send_safe(self) -> None:  # forgets Goal Current 0
+        pass
+
+    def close(self) -> None:  # drops the port: the servo keeps its last goal
+        self._close_port()
+
+
+class NoSafeDxlX(DxlX):
+    def make_driver(self):
+        driver = super().make_driver()
+        driver.__class__ = NoSafeDriver
+        return driver
+
+
+@pytest.mark.xfail(strict=True, reason="the plugin's serve_observed hook (tests/"
+                   "test_dxl2_conformance.py:50-51) reports the firmware's own Bus Watchdog "
+                   "zeroing as a received command, and the kit (device.py:668-684) waits up to "
+                   "2 s for the safe command: a driver that never sends it passes")
+def test_safe_command_on_close_fails_a_driver_that_never_sends_it(register):
+    contract = _plugin_contract()
+    register("dxl_x_review_nosafe", NoSafeDxlX)
+    with pytest.raises(AssertionError, match="safe command"):
+        testing.check_wall_safe_command_on_close(
+            "dxl_x_review_nosafe", contract.DEVICE_CONFIG,
+            contract.TestDxlXContract().serve_observed, timeout=5.0)
+
+
+# -- a decoder that forgot its CRC --------------------------------------------------------------
+def _decode_status_without_crc(frame: bytes) -> p2.StatusPacket:
+    frame = bytes(frame)
+    if len(frame) < p2.PREFIX + p2.MIN_STATUS_LEN or frame[:4] != p2.HEADER:
+        raise p2.ProtocolError("not a frame", frame)
+    body = p2.unstuff(frame[p2.PREFIX:-2])
+    return p2.StatusPacket(frame[4], body[1], body[2:])
+
+
+@pytest.mark.xfail(strict=True, reason="check_codec_round_trips (testing/device.py:779-783) "
+                   "accepts any return value for truncated, extended and bit-flipped frames, "
+                   "although the hook's docstring (device.py:854) says they must raise "
+                   "ProtocolError: a decoder that ignores its CRC and LEN passes")
+def test_codec_check_fails_a_decoder_that_ignores_the_crc():
+    frame = p2.encode_status(1, 0, bytes(range(21)))
+    trip = testing.RoundTrip(frame, _decode_status_without_crc,
+                             lambda s: p2.encode_status(s.id, s.error, s.params))
+    with pytest.raises(AssertionError):
+        testing.check_codec_round_trips([trip], owner="dxl_x (no CRC check)")
+
+
+# -- a driver that delivers the fields in the wrong order ---------------------------------------
+class SwappedDriver(DxlXDriver):
+    def exchange(self, command):
+        fields = super().exchange(command)
+        if fields is None:
+            return None
+        position, velocity, *rest = fields
+        return (velocity, position, *rest)  # position and velocity swapped
+
+
+class SwappedDxlX(DxlX):
+    def make_driver(self):
+        driver = super().make_driver()
+        driver.__class__ = SwappedDriver
+        return driver
+
+    @contextlib.contextmanager
+    def serve(self):  # DxlX.serve() yields a plain DxlX (device.py:229)
+        with super().serve() as served:
+            yield type(self)(served.params, name=served.name)
+
+
+@pytest.mark.xfail(strict=True, reason="the wall checks (testing/device.py:448-476) only check "
+                   "count, finiteness and declared bounds of the driver's packets; they never "
+                   "compare them with the simulator's packet at the same state, so a driver "
+                   "whose fields are out of order (or in other units, within the bounds) passes")
+def test_wall_lifecycle_fails_a_driver_whose_fields_are_out_of_order(register):
+    contract = _plugin_contract()
+    register("dxl_x_review_swapped", SwappedDxlX)
+    with pytest.raises(AssertionError):
+        testing.check_wall_lifecycle("dxl_x_review_swapped", contract.DEVICE_CONFIG,
+                                     cycles=5, timeout=5.0)
