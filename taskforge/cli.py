@@ -167,8 +167,16 @@ def cmd_sim(args: list[str]) -> int:
         raise UnknownNameError("sim", "simulator", name, sims, hint=plugin_hint(name, sims))
     target = sims[name]
     module_name, _, attr = target.partition(":")
-    module = importlib.import_module(module_name)
-    return int(getattr(module, attr or "main")(args[1:]) or 0)
+    try:
+        entry = importlib.import_module(module_name)
+        for part in (attr or "main").split("."):
+            entry = getattr(entry, part)
+    except Exception as exc:  # a broken plugin: one line, exit 1
+        from taskforge.errors import PluginError
+
+        raise PluginError(f"simulator {name!r} ({target}) failed to load: "
+                          f"{type(exc).__name__}: {exc}") from exc
+    return int(entry(args[1:]) or 0)
 
 
 def simulators() -> dict[str, str]:

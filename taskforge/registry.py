@@ -115,7 +115,8 @@ class Registry:
         top = cls.__module__.partition(".")[0]
         find = getattr(md, "packages_distributions", None)
         dists = find().get(top, []) if find is not None and top != "taskforge" else []
-        return f"{dists[0]} {md.version(dists[0])}" if dists else BUILTIN
+        dist = _owner(dists, cls.__module__)
+        return f"{dist} {md.version(dist)}" if dist else BUILTIN
 
     # -- lookup -----------------------------------------------------------------------------
     def get(self, kind: str, name: str, path: str = "") -> type:
@@ -128,6 +129,7 @@ class Registry:
         if entry is None:  # load close matches too, so a typo of a plugin part gets a suggestion
             for close in difflib.get_close_matches(name, self._entry_point_names(), cutoff=0.5):
                 self._load_entry_points(close)
+            entry = self._parts[kind].get(name)  # one of them may provide it under this name
         if entry is None:
             hint = self._failure_hint(name) or plugin_hint(name, self._parts[kind])
             raise UnknownNameError(path or kind, kind, name, self._parts[kind], hint=hint,
@@ -173,7 +175,11 @@ class Registry:
         self._origin = f"{dist} {version}".strip()
         try:
             obj = ep.load()
-            if callable(obj) and not isinstance(obj, type):
+            if isinstance(obj, type):
+                raise PluginError(f"the entry point names the class {obj.__name__}; it must name "
+                                  "a module that registers its parts on import, or a function "
+                                  "taking the registry")
+            if callable(obj):
                 obj(self)
         except Exception as exc:  # a broken plugin must not break taskforge
             self.failures.append(PluginFailure(ep.name, dist, f"{type(exc).__name__}: {exc}"))
@@ -185,6 +191,19 @@ class Registry:
             if f.entry_point == name:
                 return f"plugin {f.distribution!r} provides it but failed to load: {f.error}"
         return ""
+
+
+def _owner(dists: list[str], module: str) -> str | None:
+    """Of the distributions that ship a top-level package, the one with ``module``'s file (a
+    namespace package such as ``hydra_plugins`` is shared by several)."""
+    if len(dists) <= 1:
+        return dists[0] if dists else None
+    stem = module.replace(".", "/")
+    for dist in dists:
+        files = md.distribution(dist).files or ()
+        if any(str(f) in (f"{stem}.py", f"{stem}/__init__.py") for f in files):
+            return dist
+    return dists[0]
 
 
 def plugin_hint(name: str, known) -> str:

@@ -109,13 +109,15 @@ class TestUR5(DeviceContract):
                                    tool_vector=(0.1, -0.2, 0.7, 0.0, 3.1, 0.0),
                                    digital_inputs=5, safety_mode=3, robot_mode=7,
                                    speed_scaling=0.5)
-            yield RoundTrip(state, urp.encode_message, urp.decode_message, f"layout {size}")
+            # the real-time message has a size field but no checksum: a flipped bit can decode
+            yield RoundTrip(state, urp.encode_message, urp.decode_message, f"layout {size}",
+                            checked=False)
         scripts = (urp.Script("speedj", (0.1, -0.2, 0.0, 0.0, 0.05, -0.3), 1.4, t=0.008),
                    urp.Script("movej", Q_REF, 1.4, 1.05, 2.0, 0.0),
                    urp.Script("servoj", Q_REF, 0.0, 0.0, 0.008, lookahead_time=0.1, gain=300.0),
                    urp.Script("stopj", None, 3.0))
         for s in scripts:
-            yield RoundTrip(s, urp.format_script, urp.parse_script, s.kind)
+            yield RoundTrip(s, urp.format_script, urp.parse_script, s.kind, checked=False)
 
     @contextlib.contextmanager
     def serve_observed(self, device):
@@ -167,8 +169,9 @@ class TestCreate2(DeviceContract):
         yield RoundTrip(frame, lambda b: oi.decode_frame(ids, b),
                         lambda v: oi.encode_frame(ids, v), "the stream frame")
         for right, left in ((0, 0), (-150, 150), (500, -500)):
-            yield RoundTrip(oi.drive_direct(right, left), _one_command,
-                            lambda c: oi.drive_direct(*c.args), f"Drive Direct {right} {left}")
+            yield RoundTrip(oi.drive_direct(right, left), _one_command,  # no checksum on commands
+                            lambda c: oi.drive_direct(*c.args), f"Drive Direct {right} {left}",
+                            checked=False)
         for char in (0, 161, 168, 172, 244, 255):
             yield RoundTrip(char, oi.ir_bits, lambda bits: oi.ir_char(*bits), f"IR char {char}",
                             equal=lambda back, c: back == c or not any(oi.ir_bits(c)))

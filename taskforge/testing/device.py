@@ -42,13 +42,19 @@ ServeObserved = Callable[[Any], contextlib.AbstractContextManager]
 class RoundTrip(NamedTuple):
     """One codec round trip: ``back(there(value))`` must equal ``value`` (``equal(a, b)`` if
     given, else ``==``). ``value`` is bytes for a decode-then-encode trip, or an object (a
-    packet, a command) for an encode-then-decode trip. A plain 3-tuple works as well."""
+    packet, a command) for an encode-then-decode trip. A plain 3-tuple works as well.
+
+    ``checked``: the frame carries a checksum or CRC and a length, so the decoder must raise
+    ProtocolError on every truncated, extended or bit-flipped copy (a decoder that returns for
+    one has accepted a corrupt frame). Set it False for a format without them (UR's real-time
+    messages): corrupted copies must then only return or raise ProtocolError."""
 
     value: Any
     there: Callable[[Any], Any]
     back: Callable[[Any], Any]
     label: str = ""
     equal: Callable[[Any, Any], bool] | None = None
+    checked: bool = True
 
 
 
@@ -740,6 +746,11 @@ def check_wall_safe_command_on_close(device_type: str, config: Mapping[str, Any]
 # =============================================================================================
 # 6. codec round trips
 # =============================================================================================
+def _short_hex(data: bytes, n: int = 24) -> str:
+    text = data[:n].hex(" ")
+    return text if len(data) <= n else f"{text} ... ({len(data)} bytes)"
+
+
 def _mutations(data: bytes, rng: np.random.Generator, flips: int) -> Iterator[bytes]:
     n = len(data)
     for cut in sorted({0, 1, n // 2, n - 1} - {n}):
@@ -753,7 +764,8 @@ def _mutations(data: bytes, rng: np.random.Generator, flips: int) -> Iterator[by
 def check_codec_round_trips(trips: Iterable[Any], *, owner: str = "codec", seed: int = 0,
                             flips: int = 20) -> int:
     """``back(there(value)) == value`` for each round trip; a decoder given corrupted bytes
-    returns or raises ProtocolError (clause 6). Returns the number of round trips checked."""
+    raises ProtocolError (or, for a ``checked=False`` format, returns or raises it) (clause 6).
+    Returns the number of round trips checked."""
     rng = np.random.default_rng(seed)
     n = 0
     for k, item in enumerate(trips):
@@ -780,11 +792,16 @@ def check_codec_round_trips(trips: Iterable[Any], *, owner: str = "codec", seed:
             try:
                 decoder(bad)
             except TaskforgeError:
-                pass
+                continue
             except Exception as exc:
-                _fail(f"{owner}: {label}: decoding corrupted bytes {bad.hex(' ')} raised "
+                _fail(f"{owner}: {label}: decoding corrupted bytes {_short_hex(bad)} raised "
                       f"{type(exc).__name__}: {exc}; a decoder raises "
                       "taskforge.errors.ProtocolError on bytes that are not a valid frame")
+            if trip.checked:
+                _fail(f"{owner}: {label}: the decoder accepted corrupted bytes "
+                      f"{_short_hex(bad)} (of {_short_hex(data)}); a frame with a checksum and a "
+                      "length must raise ProtocolError (RoundTrip(checked=False) for a format "
+                      "without them)")
     return n
 
 

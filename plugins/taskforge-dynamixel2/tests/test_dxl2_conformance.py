@@ -46,7 +46,10 @@ class TestDxlXContract(testing.DeviceContract):
         from taskforge_dynamixel2.server import DxlXServer
 
         with DxlXServer(position_rad=-1.309) as server:
-            params = dataclasses.replace(device.params, transport=f"serial://{server.path}")
+            # The bus watchdog off: its own zeroing of the goal would pass for the safe command
+            # the kit checks the driver sends; only what the host writes is observed.
+            params = dataclasses.replace(device.params, transport=f"serial://{server.path}",
+                                         bus_watchdog_ms=0)
             yield type(device)(params, name=device.name), lambda: [
                 (ma,) for _, ma in list(server.commands)]
 

@@ -1,5 +1,6 @@
 """The plugin at its edges (found by an independent review): the bus watchdog's error number,
 open() retried after a corrupted request, the current limit after the unit conversion.
+
 The driver tests run DxlXDriver against the plugin's own Firmware through an in-process fake
 serial port (synchronous, no pty, no thread, no process), so each test is deterministic and
 ends in well under a second.

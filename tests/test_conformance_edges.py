@@ -1,8 +1,9 @@
-"""Review 2: does the conformance kit (taskforge.testing) fail a broken device?
+"""Does the conformance kit (taskforge.testing) fail a broken device? (found by an independent
+review, with the example plugin's ``dxl_x``; skipped where the plugin is not installed)
 
 Each test builds a deliberately broken variant of the plugin's ``dxl_x`` and expects the kit to
-raise AssertionError; today it passes them. Broken device types are registered under review-only
-names and removed again; servers are the kit's own (stopped by it).
+raise AssertionError. Broken device types are registered under test-only names and removed
+again; servers are the kit's own (stopped by it). The strict xfail is a known gap of the kit.
 """
 
 from __future__ import annotations
@@ -22,14 +23,14 @@ from taskforge_dynamixel2.driver import DxlXDriver
 from taskforge import testing
 from taskforge.registry import REGISTRY
 
-_PLUGIN_TESTS = (Path(__file__).resolve().parents[2] / "plugins" / "taskforge-dynamixel2"
+_PLUGIN_TESTS = (Path(__file__).resolve().parents[1] / "plugins" / "taskforge-dynamixel2"
                  / "tests")
 
 
 def _plugin_contract():
     """The plugin's own tests/test_dxl2_conformance.py (its config and serve_observed hook)."""
     spec = importlib.util.spec_from_file_location(
-        "_review2_dxl2_conformance", _PLUGIN_TESTS / "test_dxl2_conformance.py")
+        "_edges_dxl2_conformance", _PLUGIN_TESTS / "test_dxl2_conformance.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -65,10 +66,6 @@ class NoSafeDxlX(DxlX):
         return driver
 
 
-@pytest.mark.xfail(strict=True, reason="the plugin's serve_observed hook (tests/"
-                   "test_dxl2_conformance.py:50-51) reports the firmware's own Bus Watchdog "
-                   "zeroing as a received command, and the kit (device.py:668-684) waits up to "
-                   "2 s for the safe command: a driver that never sends it passes")
 def test_safe_command_on_close_fails_a_driver_that_never_sends_it(register):
     contract = _plugin_contract()
     register("dxl_x_review_nosafe", NoSafeDxlX)
@@ -87,10 +84,6 @@ def _decode_status_without_crc(frame: bytes) -> p2.StatusPacket:
     return p2.StatusPacket(frame[4], body[1], body[2:])
 
 
-@pytest.mark.xfail(strict=True, reason="check_codec_round_trips (testing/device.py:779-783) "
-                   "accepts any return value for truncated, extended and bit-flipped frames, "
-                   "although the hook's docstring (device.py:854) says they must raise "
-                   "ProtocolError: a decoder that ignores its CRC and LEN passes")
 def test_codec_check_fails_a_decoder_that_ignores_the_crc():
     frame = p2.encode_status(1, 0, bytes(range(21)))
     trip = testing.RoundTrip(frame, _decode_status_without_crc,
