@@ -139,12 +139,12 @@ def cmd_plugins(args: list[str]) -> int:
 
     if args:
         raise ConfigError("plugins", "no arguments", " ".join(args))
-    entries = list(REGISTRY.all())
-    w_kind = max(len("kind"), *(len(e.kind) for e in entries))
-    w_name = max(len("name"), *(len(e.name) for e in entries))
+    rows = [(e.kind, e.name, e.origin) for e in REGISTRY.all()] + simulator_rows()
+    w_kind = max(len("kind"), *(len(k) for k, _, _ in rows))
+    w_name = max(len("name"), *(len(n) for _, n, _ in rows))
     print(f"{'kind':<{w_kind}}  {'name':<{w_name}}  origin")
-    for e in entries:
-        print(f"{e.kind:<{w_kind}}  {e.name:<{w_name}}  {e.origin}")
+    for kind, name, origin in rows:
+        print(f"{kind:<{w_kind}}  {name:<{w_name}}  {origin}")
     for f in REGISTRY.failures:
         print(f"failed: entry point {f.entry_point!r} of {f.distribution}: {f.error}")
     return 0
@@ -177,6 +177,18 @@ def cmd_sim(args: list[str]) -> int:
         raise PluginError(f"simulator {name!r} ({target}) failed to load: "
                           f"{type(exc).__name__}: {exc}") from exc
     return int(entry(args[1:]) or 0)
+
+
+def simulator_rows() -> list[tuple[str, str, str]]:
+    """``taskforge sim`` names for ``taskforge plugins``: (``simulator``, name, origin)."""
+    import importlib.metadata as md
+
+    rows = [("simulator", name, "built-in") for name in SIMULATORS]
+    for ep in md.entry_points(group=SIM_ENTRY_POINTS):
+        if ep.name not in SIMULATORS:
+            dist = f"{ep.dist.name} {ep.dist.version}" if ep.dist is not None else "unknown"
+            rows.append(("simulator", ep.name, dist))
+    return rows
 
 
 def simulators() -> dict[str, str]:

@@ -279,3 +279,10 @@ def test_check_prints_a_learners_resolved_hyperparameters(capsys):
     out = capsys.readouterr().out
     assert "agent: trpo (TRPO, configuration paper-08)" in out
     assert "batch_size=512" in out and "delta_kl=0.01882" in out
+
+
+def test_plugins_lists_the_simulators_too(capsys):
+    assert main(["plugins"]) == 0
+    out = capsys.readouterr().out
+    for name in ("dxl", "ur5", "create2"):
+        assert re.search(rf"^simulator\s+{name}\s+built-in$", out, re.M)
