@@ -59,7 +59,7 @@ def test_plugins_columns_are_aligned(capsys):
 def test_plugins_order_follows_kinds(capsys):
     _, out, _ = run(capsys, "plugins")
     kinds = [line.split()[0] for line in out.splitlines()[1:]]
-    order = list(registry_mod.KINDS)
+    order = [*registry_mod.KINDS, "simulator"]
     assert kinds == sorted(kinds, key=order.index)
 
 
