@@ -88,12 +88,13 @@ class DxlXParams(DeviceParams):
 class CurrentSafetyFilter:
     """The limits of the task file applied to one current command (see the module docstring).
 
-    ``pos``, ``vel``, ``temp`` and ``fault`` are the packet indices of the position, velocity,
-    temperature and hardware-error fields.
+    ``pos``, ``vel``, ``temp``, ``fault`` and ``alert`` are the packet indices of the position,
+    velocity, temperature, hardware-error and status-error fields (zero current while either
+    reports a fault: the alert bit alone counts, in case the hardware-error read failed).
     """
 
     def __init__(self, limits: DxlXLimits, rw_cycle: float, *, pos: int, vel: int, temp: int,
-                 fault: int):
+                 fault: int, alert: int):
         self.imax = limits.current_ma
         self.lo, self.hi = (math.radians(a) for a in limits.angle_deg)
         self.tmax = limits.temperature_c
@@ -101,7 +102,7 @@ class CurrentSafetyFilter:
         self.full_circle = self.hi - self.lo >= 2 * math.pi - 1e-9
         self.two_a = 2.0 * (limits.brake_decel_rad_s2 or 0.1 * limits.current_ma)
         self.rw = rw_cycle
-        self.idx = (pos, vel, temp, fault)
+        self.idx = (pos, vel, temp, fault, alert)
 
     def __call__(self, command: Command, packet: Packet | None) -> Command:
         i = command[0]
@@ -110,8 +111,8 @@ class CurrentSafetyFilter:
         imax = self.imax
         i = imax if i > imax else (-imax if i < -imax else i)
         if packet is not None:
-            pos, vel, temp, fault = self.idx
-            if packet[temp] > self.tmax or packet[fault]:
+            pos, vel, temp, fault, alert = self.idx
+            if packet[temp] > self.tmax or packet[fault] or int(packet[alert]) & 0x80:
                 return (0.0,)
             if not self.full_circle:
                 i = self._guard_angle(i, packet[pos], packet[vel])
@@ -153,7 +154,7 @@ class DxlX(Device):
         self._filter = CurrentSafetyFilter(
             params.limits, params.rw_cycle, pos=self.field_index("position_rad"),
             vel=self.field_index("velocity_rad_s"), temp=self.field_index("temperature_c"),
-            fault=self.field_index("hardware_error"))
+            fault=self.field_index("hardware_error"), alert=self.field_index("error"))
 
     @property
     def model_info(self) -> ct.Model:
@@ -226,7 +227,7 @@ class DxlX(Device):
                 "--drop-rate", repr(s.drop_rate)]
         with serve_subprocess(args) as (path, _proc):
             params = dataclasses.replace(self.params, transport=SERIAL_PREFIX + path)
-            yield DxlX(params, name=self.name)
+            yield type(self)(params, name=self.name)
 
     def describe(self) -> str:
         p, lim, info = self.params, self.params.limits, self.model_info

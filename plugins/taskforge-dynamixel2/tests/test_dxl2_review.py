@@ -132,3 +132,16 @@ def test_the_current_reaching_the_servo_never_exceeds_limits_current_ma():
     sim.step(device.filter((1e6,), None), device.rw_cycle)
     fw = sim.firmware
     assert abs(fw.field("goal_current")) * fw.info.ma_per_unit <= 100.0
+
+
+def test_the_alert_bit_alone_stops_the_current():
+    """The hardware-error read may fail; the status's alert bit still zeroes the command."""
+    from taskforge.testing import make_device
+
+    device = make_device("dxl_x", {"limits": {"current_ma": 100}})
+    packet = [0.0] * (1 + len(device.packet_fields))
+    packet[device.field_index("position_rad")] = -1.3
+    packet[device.field_index("temperature_c")] = 30.0
+    assert device.filter((50.0,), tuple(packet)) == (50.0,)
+    packet[device.field_index("error")] = 0x80
+    assert device.filter((50.0,), tuple(packet)) == (0.0,)
