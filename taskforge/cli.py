@@ -83,6 +83,9 @@ def cmd_run(args: list[str]) -> int:
     if any(a.startswith("resume=") for a in args):
         return _resume(args)
     multirun = any(a in ("-m", "--multirun") for a in args)
+    from taskforge.config import check_hydra_untouched
+
+    check_hydra_untouched([a for a in args if not a.startswith("-")])
     if not multirun:
         prepare(load_config(_overrides(args)))  # exit 2 before Hydra starts anything
     from taskforge.config import normalize_overrides

@@ -94,6 +94,54 @@ def load_config(overrides: Sequence[str] = ()):
         raise _unknown_key(error, overrides) or error
 
 
+#: Hydra settings that a task or agent file must leave as the root config and the command line
+#: set them: Hydra builds its callbacks and launchers at start-up, before taskforge validates
+#: anything, so a task file (``# @package _global_``) must not be able to name them.
+HYDRA_GUARDED = ("callbacks", "launcher", "sweeper", "searchpath", "run", "sweep", "job_logging",
+                 "hydra_logging", "output_subdir")
+
+
+def check_hydra_untouched(overrides: Sequence[str]) -> None:
+    """Refuse a task or agent file (each choice of a sweep too) that changes Hydra's own
+    settings or ``hydra.job.env_set``; ConfigError naming the group and the setting."""
+    from hydra import compose
+    from hydra.errors import HydraException
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    overrides = normalize_overrides(overrides)
+    choices: dict[str, list[str]] = {}
+    plain = []
+    for item in overrides:
+        key, eq, value = item.lstrip("+").partition("=")
+        if key in GROUPS and eq:
+            choices[key] = value.split(",")
+        elif not ("," in value or value.startswith(("range(", "choice(", "glob(", "interval("))):
+            plain.append(item)
+
+    def guarded(extra: list[str]) -> dict:
+        cfg = compose(config_name="config", overrides=[*plain, *extra], return_hydra_config=True)
+        hydra = OmegaConf.to_container(cfg.hydra, resolve=False)
+        out = {k: hydra.get(k) for k in HYDRA_GUARDED}
+        out["job.env_set"] = hydra.get("job", {}).get("env_set")
+        return out
+
+    with _hydra():
+        try:
+            base = guarded([])
+            for group, values in choices.items():
+                for value in values:
+                    got = guarded([f"{group}={value}"])
+                    changed = sorted(k for k in got if got[k] != base[k])
+                    if changed:
+                        raise ConfigError(group, f"a {group} file that leaves Hydra's settings "
+                                          "alone", f"{value} sets hydra.{changed[0]}",
+                                          hint="a task or agent file is data; it cannot "
+                                          "configure Hydra (callbacks, launchers...)")
+        except (HydraException, OmegaConfBaseException):
+            return  # load_config reports an invalid override, with its key path
+
+
 def _check_group_choices(overrides: list[str]) -> None:
     for item in overrides:
         m = re.fullmatch(r"\+?(task|agent)=([^,\s]+)", item)
