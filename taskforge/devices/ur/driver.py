@@ -143,6 +143,25 @@ class UR5Driver(Driver):
         if self._sock is None:
             return
         self.send_safe()
+        self._flush_and_close()
+
+    def _flush_and_close(self, wait_s: float = 0.05) -> None:
+        """Close so that the stopj just sent reaches the controller: half-close (FIN after the
+        data), wait up to ``wait_s`` for the controller to acknowledge every byte, reading and
+        discarding its stream meanwhile, then close. A plain close() with unread stream bytes
+        in the receive buffer sends a reset, and a reset may discard the unsent or unread
+        stopj (seen: 2 of 20 env-process kills left the arm without one)."""
+        sock = self._sock
+        with contextlib.suppress(OSError):
+            sock.shutdown(socket.SHUT_WR)
+            deadline = time.monotonic() + wait_s
+            while time.monotonic() < deadline:
+                with contextlib.suppress(BlockingIOError, InterruptedError):
+                    if not sock.recv(65536):
+                        break  # the controller closed its side too
+                if _unacked(sock) == 0 and not select.select([sock], [], [], 0)[0]:
+                    break
+                select.select([sock], [], [], 0.002)
         self._close_socket()
 
     def _close_socket(self) -> None:
@@ -295,3 +314,18 @@ def _describe(exc: Exception) -> str:
     if isinstance(exc, OSError):
         return f"{type(exc).__name__}: {_why(exc)}"
     return f"{type(exc).__name__}: {exc}"
+
+
+_SIOCOUTQ = 0x5411  # Linux: bytes in the send queue not yet acknowledged by the peer
+
+
+def _unacked(sock: socket.socket) -> int:
+    """Bytes sent on ``sock`` the peer has not acknowledged yet (0 where unknown)."""
+    import fcntl
+    import struct
+
+    try:
+        data = fcntl.ioctl(sock.fileno(), _SIOCOUTQ, b"\0\0\0\0")
+    except OSError:
+        return 0
+    return struct.unpack("i", data)[0]
