@@ -89,6 +89,17 @@ class Driver(abc.ABC):
     def close(self) -> None:
         """Command the safe state, leave the control mode and close the port (idempotent)."""
 
+    def rescue(self) -> None:
+        """Command the safe state as fast as possible from a process that did not run the
+        device (the env process, after its device loop died): by default open, send_safe,
+        close. A driver whose ``open`` is slow (a reset and a boot wait) overrides it to send
+        the safe command first."""
+        try:
+            self.open()
+            self.send_safe()
+        finally:
+            self.close()
+
 
 class Device(abc.ABC):
     """Base class of registered device types.

@@ -20,7 +20,6 @@ and a script using this runtime needs the usual ``if __name__ == "__main__":`` g
 
 from __future__ import annotations
 
-import contextlib
 import multiprocessing as mp
 import os
 import time
@@ -299,18 +298,11 @@ class WallRuntime(Runtime):
         if i in self._rescued:
             return "safe state already commanded from the env process"
         self._rescued.add(i)
-        driver = None
         try:
-            driver = self._devices[i].make_driver()
-            driver.open()
-            driver.send_safe()
+            self._devices[i].make_driver().rescue()
             return "safe state commanded from the env process"
         except Exception as exc:  # the device may be gone with its loop
             return f"could not command the safe state from the env process ({exc})"
-        finally:
-            if driver is not None:
-                with contextlib.suppress(Exception):
-                    driver.close()
 
     def _failure(self, i: int) -> DeviceError:
         port, message = self._res.channels[i].error()

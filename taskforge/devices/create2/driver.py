@@ -254,6 +254,24 @@ class Create2Driver(Driver):
         self._quiet(lambda: self._write(oi.pause_stream()))
         self._close_port()
 
+    def rescue(self) -> None:
+        """Drive Direct (0, 0) at once on a raw port (the robot is in Safe mode: the dead loop
+        was driving it), then pause the stream and close: no Reset, no boot wait (``open``
+        would leave the wheels turning for ``boot_wait_s``)."""
+        try:
+            ser = serial.Serial(self.port, self.baud, timeout=_READ_TIMEOUT_S, write_timeout=0.5)
+        except _PORT_ERRORS as exc:
+            raise DeviceError(self.port, f"cannot open serial port: {exc}") from exc
+        try:
+            ser.write(oi.drive_direct(0, 0))
+            ser.write(oi.pause_stream())
+            ser.flush()
+        except _PORT_ERRORS as exc:
+            raise DeviceError(self.port, f"serial port failed: {exc}") from exc
+        finally:
+            with contextlib.suppress(*_PORT_ERRORS):
+                ser.close()
+
     def send_safe(self) -> None:
         """Drive Direct (0, 0) on the open port, if there is one; never raises."""
         if self._serial is not None:

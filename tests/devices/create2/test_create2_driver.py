@@ -488,3 +488,33 @@ def test_a_port_error_stops_the_wheels_before_the_port_closes(serve, make_driver
         time.sleep(0.005)
     assert received(server)[-1] == (oi.DRIVE_DIRECT, (0, 0))
     assert server.arena.requested_mm_s == (0, 0)
+
+
+def test_rescue_stops_the_wheels_first_without_a_reset(monkeypatch):
+    """The env process's rescue after its device loop died: Drive Direct (0, 0) is the first
+    byte string on the port; no Reset and no boot wait (a real robot would drive on for
+    boot_wait_s), then the stream is paused."""
+    from taskforge.devices.create2 import driver as drv
+
+    written = []
+
+    class FakeSerial:
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def write(self, data):
+            written.append(bytes(data))
+
+        def flush(self):
+            pass
+
+        def close(self):
+            written.append(b"<closed>")
+
+    monkeypatch.setattr(drv.serial, "Serial", FakeSerial)
+    d = drv.Create2Driver("/dev/null", boot_wait_s=5.0)
+    t = time.monotonic()
+    d.rescue()
+    assert time.monotonic() - t < 0.5
+    assert written == [oi.drive_direct(0, 0), oi.pause_stream(), b"<closed>"]
+    assert oi.reset() not in written
