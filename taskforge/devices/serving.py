@@ -102,3 +102,68 @@ def serve_until_stopped(first_line: Callable[[], str], stop: Callable[[], None],
         stop()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+
+
+class PtyServer:
+    """What the pty protocol servers share (DXL, Create 2, plugins'): a raw pty pair and a wake
+    pipe, one serving thread, an optional line log, ``stop()`` (idempotent) and the context
+    manager.
+
+    A subclass's ``__init__`` sets ``log_path`` and the attributes below (``_fds = []``,
+    ``_log = None``, ``_thread = None``, ``_stop = threading.Event()``, ``path = None``); it
+    implements ``_serve()`` (reads ``_fds[0]``, the master; ``_fds[2]`` becomes readable when
+    ``stop()`` wakes it) and may override ``_on_start(now)``.
+    """
+
+    _thread_name = "pty-server"
+    log_path: str | None
+    path: str | None
+
+    def start(self) -> str:
+        """Open the pty and start serving; return the slave's path (idempotent while running)."""
+        import tty
+
+        if self._thread is not None:
+            return self.path  # type: ignore[return-value]
+        if self.log_path is not None:
+            self._log = open(self.log_path, "a", encoding="utf-8", buffering=1)  # noqa: SIM115
+        master, slave = os.openpty()
+        wake_r, wake_w = os.pipe()
+        self._fds = [master, slave, wake_r, wake_w]
+        tty.setraw(slave)
+        os.set_blocking(master, False)
+        self.path = os.ttyname(slave)
+        self._on_start(time.monotonic())
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._serve, name=self._thread_name, daemon=True)
+        self._thread.start()
+        return self.path
+
+    def _on_start(self, now: float) -> None:
+        """Called once the pty exists, before the thread starts."""
+
+    def _serve(self) -> None:
+        raise NotImplementedError
+
+    def stop(self) -> None:
+        """Stop the thread, close the pty and the log (idempotent)."""
+        thread, self._thread = self._thread, None
+        self._stop.set()
+        if thread is not None:
+            with contextlib.suppress(OSError):
+                os.write(self._fds[3], b"x")
+            thread.join(timeout=2.0)
+        for fd in self._fds:
+            with contextlib.suppress(OSError):
+                os.close(fd)
+        self._fds = []
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+
+    def __enter__(self):
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

@@ -18,11 +18,10 @@ import select
 import sys
 import threading
 import time
-import tty
 from collections.abc import Iterator, Sequence
 from typing import IO
 
-from taskforge.devices.serving import serve_module, serve_until_stopped
+from taskforge.devices.serving import PtyServer, serve_module, serve_until_stopped
 
 from taskforge_dynamixel2 import protocol as p2
 from taskforge_dynamixel2.firmware import (
@@ -37,7 +36,7 @@ PROG = "taskforge sim dxl_x"
 MODULE = "taskforge_dynamixel2.server"
 
 
-class DxlXServer:
+class DxlXServer(PtyServer):
     """Serve one simulated MX-64(2.0) on a pty in real time, from a background thread.
 
     Counters: ``requests`` (frames with a valid CRC, answered or not), ``bad_crcs``, ``replies``
@@ -48,6 +47,8 @@ class DxlXServer:
     line: frames are still executed). With ``record_replies`` each reply is kept in
     ``reply_log`` as ``(reply as built, bytes sent)``.
     """
+
+    _thread_name = "dxl-x-server"
 
     def __init__(
         self,
@@ -90,49 +91,11 @@ class DxlXServer:
         self._deadline = math.inf
 
     # -- lifecycle ----------------------------------------------------------------------------
-    def start(self) -> str:
-        """Open the pty and start serving; return the slave's path (idempotent while running)."""
-        if self._thread is not None:
-            return self.path  # type: ignore[return-value]
-        if self.log_path is not None:
-            self._log = open(self.log_path, "a", encoding="utf-8", buffering=1)  # noqa: SIM115
-        master, slave = os.openpty()
-        wake_r, wake_w = os.pipe()
-        self._fds = [master, slave, wake_r, wake_w]
-        tty.setraw(slave)
-        os.set_blocking(master, False)
-        self.path = os.ttyname(slave)
-        now = time.monotonic()
+    def _on_start(self, now: float) -> None:
         self.firmware.advance(now)
         if self.no_reply_after is not None:
             self._deadline = now + self.no_reply_after
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._serve, name="dxl-x-server", daemon=True)
-        self._thread.start()
-        return self.path
 
-    def stop(self) -> None:
-        """Stop the thread, close the pty and the log (idempotent)."""
-        thread, self._thread = self._thread, None
-        self._stop.set()
-        if thread is not None:
-            with contextlib.suppress(OSError):
-                os.write(self._fds[3], b"x")
-            thread.join(timeout=2.0)
-        for fd in self._fds:
-            with contextlib.suppress(OSError):
-                os.close(fd)
-        self._fds = []
-        if self._log is not None:
-            self._log.close()
-            self._log = None
-
-    def __enter__(self) -> DxlXServer:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     # -- serving ------------------------------------------------------------------------------
     def _serve(self) -> None:

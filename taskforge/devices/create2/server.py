@@ -53,7 +53,6 @@ import subprocess
 import sys
 import threading
 import time
-import tty
 from collections import Counter, deque
 from collections.abc import Iterator, Mapping, Sequence
 from typing import IO
@@ -63,7 +62,7 @@ import numpy as np
 from taskforge.devices.create2 import protocol as oi
 from taskforge.devices.create2.arena import ArenaParams, Create2Arena
 from taskforge.devices.create2.sim import PROTOCOL_NAMES
-from taskforge.devices.serving import serve_module, serve_until_stopped
+from taskforge.devices.serving import PtyServer, serve_module, serve_until_stopped
 from taskforge.errors import DeviceError
 from taskforge.runtime.clock import monotonic, sleep_until
 
@@ -93,8 +92,10 @@ def _clears_odometry(ids: Sequence[int]) -> bool:
     return any(m in _ODOMETRY_IDS for pid in ids for m in oi.members(pid))
 
 
-class Create2Server:
+class Create2Server(PtyServer):
     """Serve one simulated Create 2 on a pty in real time (see the module docstring)."""
+
+    _thread_name = "create2-server"
 
     def __init__(
         self,
@@ -170,46 +171,7 @@ class Create2Server:
         self._stop = threading.Event()
 
     # -- lifecycle ----------------------------------------------------------------------------
-    def start(self) -> str:
-        """Open the pty and start serving; return the slave's path (idempotent while running).
-        Raises OSError (a log file that cannot be opened) with nothing left open."""
-        if self._thread is not None:
-            return self.path  # type: ignore[return-value]
-        if self.log_path is not None:
-            self._log = open(self.log_path, "a", encoding="utf-8", buffering=1)  # noqa: SIM115
-        master, slave = os.openpty()
-        wake_r, wake_w = os.pipe()
-        self._fds = [master, slave, wake_r, wake_w]
-        tty.setraw(slave)
-        os.set_blocking(master, False)
-        self.path = os.ttyname(slave)
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="create2-server", daemon=True)
-        self._thread.start()
-        return self.path
 
-    def stop(self) -> None:
-        """Stop the thread, close the pty and the log (idempotent)."""
-        thread, self._thread = self._thread, None
-        self._stop.set()
-        if thread is not None:
-            with contextlib.suppress(OSError):
-                os.write(self._fds[3], b"x")
-            thread.join(timeout=2.0)
-        for fd in self._fds:
-            with contextlib.suppress(OSError):
-                os.close(fd)
-        self._fds = []
-        if self._log is not None:
-            self._log.close()
-            self._log = None
-
-    def __enter__(self) -> Create2Server:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     @property
     def streaming(self) -> bool:
@@ -255,7 +217,7 @@ class Create2Server:
             self.arena.set_wheel_drop(left, right)
 
     # -- the loop -----------------------------------------------------------------------------
-    def _run(self) -> None:
+    def _serve(self) -> None:
         try:
             self._loop()
         except BaseException as exc:  # recorded for the owner: the robot has stopped

@@ -20,7 +20,6 @@ import subprocess
 import sys
 import threading
 import time
-import tty
 from collections.abc import Iterator, Sequence
 from typing import IO
 
@@ -33,7 +32,7 @@ from taskforge.devices.dxl.firmware import (
     checksum_ok,
 )
 from taskforge.devices.dxl.model import MX64Model, MX64Params
-from taskforge.devices.serving import serve_module, serve_until_stopped
+from taskforge.devices.serving import PtyServer, serve_module, serve_until_stopped
 from taskforge.errors import ConfigError
 
 SELECT_TIMEOUT_S = 0.05
@@ -41,7 +40,7 @@ PROG = "taskforge sim dxl"
 MODULE = "taskforge.devices.dxl.server"
 
 
-class DxlServer:
+class DxlServer(PtyServer):
     """Serve one simulated MX-64 on a pty in real time, from a background thread.
 
     Counters: ``requests`` (frames with a valid checksum received, answered or not),
@@ -53,6 +52,8 @@ class DxlServer:
     but no status packet is sent. With ``record_replies`` every reply is kept in
     ``reply_log`` as ``(reply as built, bytes sent)`` for fault benchmarks.
     """
+
+    _thread_name = "dxl-server"
 
     def __init__(
         self,
@@ -101,49 +102,11 @@ class DxlServer:
         self._deadline = math.inf
 
     # -- lifecycle ----------------------------------------------------------------------------
-    def start(self) -> str:
-        """Open the pty and start serving; return the slave's path (idempotent while running)."""
-        if self._thread is not None:
-            return self.path  # type: ignore[return-value]
-        if self.log_path is not None:
-            self._log = open(self.log_path, "a", encoding="utf-8", buffering=1)  # noqa: SIM115
-        master, slave = os.openpty()
-        wake_r, wake_w = os.pipe()
-        self._fds = [master, slave, wake_r, wake_w]
-        tty.setraw(slave)
-        os.set_blocking(master, False)
-        self.path = os.ttyname(slave)
-        now = time.monotonic()
+    def _on_start(self, now: float) -> None:
         self.table.advance(now)
         if self.no_reply_after is not None:
             self._deadline = now + self.no_reply_after
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._serve, name="dxl-server", daemon=True)
-        self._thread.start()
-        return self.path
 
-    def stop(self) -> None:
-        """Stop the thread, close the pty and the log (idempotent)."""
-        thread, self._thread = self._thread, None
-        self._stop.set()
-        if thread is not None:
-            with contextlib.suppress(OSError):
-                os.write(self._fds[3], b"x")
-            thread.join(timeout=2.0)
-        for fd in self._fds:
-            with contextlib.suppress(OSError):
-                os.close(fd)
-        self._fds = []
-        if self._log is not None:
-            self._log.close()
-            self._log = None
-
-    def __enter__(self) -> DxlServer:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     # -- serving ------------------------------------------------------------------------------
     def _serve(self) -> None:
