@@ -9,6 +9,7 @@ no server behind).
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import math
 import os
@@ -167,3 +168,15 @@ class PtyServer:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+class UsageError(Exception):
+    """A simulator command line that cannot run: printed as one line, exit status 2."""
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors raise :class:`UsageError` (one readable line) instead of
+    printing the usage and exiting."""
+
+    def error(self, message: str):
+        raise UsageError(message)

@@ -21,7 +21,9 @@ import time
 from collections.abc import Iterator, Sequence
 from typing import IO
 
+from taskforge.devices.serving import OneLineParser as _Parser
 from taskforge.devices.serving import PtyServer, serve_module, serve_until_stopped
+from taskforge.devices.serving import UsageError as _UsageError
 
 from taskforge_dynamixel2 import protocol as p2
 from taskforge_dynamixel2.firmware import (
@@ -195,13 +197,6 @@ def _check(name: str, ok: bool, expected: str, found: object) -> None:
 
 
 # -- CLI ------------------------------------------------------------------------------------
-class _UsageError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one readable line instead of usage + error
-        raise _UsageError(message)
 
 
 def _parser() -> argparse.ArgumentParser:

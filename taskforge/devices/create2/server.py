@@ -62,7 +62,9 @@ import numpy as np
 from taskforge.devices.create2 import protocol as oi
 from taskforge.devices.create2.arena import ArenaParams, Create2Arena
 from taskforge.devices.create2.sim import PROTOCOL_NAMES
+from taskforge.devices.serving import OneLineParser as _Parser
 from taskforge.devices.serving import PtyServer, serve_module, serve_until_stopped
+from taskforge.devices.serving import UsageError as _UsageError
 from taskforge.errors import DeviceError
 from taskforge.runtime.clock import monotonic, sleep_until
 
@@ -412,13 +414,6 @@ class Create2Server(PtyServer):
 
 
 # -- CLI ------------------------------------------------------------------------------------
-class _UsageError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one readable line instead of usage + error
-        raise _UsageError(message)
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -32,7 +32,9 @@ from taskforge.devices.dxl.firmware import (
     checksum_ok,
 )
 from taskforge.devices.dxl.model import MX64Model, MX64Params
+from taskforge.devices.serving import OneLineParser as _Parser
 from taskforge.devices.serving import PtyServer, serve_module, serve_until_stopped
+from taskforge.devices.serving import UsageError as _UsageError
 from taskforge.errors import ConfigError
 
 SELECT_TIMEOUT_S = 0.05
@@ -193,13 +195,6 @@ class DxlServer(PtyServer):
 
 
 # -- CLI ------------------------------------------------------------------------------------
-class _UsageError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one readable line instead of usage + error
-        raise _UsageError(message)
 
 
 def _parser() -> argparse.ArgumentParser:
