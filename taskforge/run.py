@@ -61,6 +61,7 @@ from taskforge.checkpoint import (
 from taskforge.compose import Task, compose_task
 from taskforge.config import RunParams, run_params
 from taskforge.env import TimedEnv, check_transports
+from taskforge.errors import DeviceError
 from taskforge.params import build_params
 from taskforge.registry import REGISTRY
 
@@ -342,7 +343,8 @@ def _segment_seed(seed: int, segment: int) -> int:
 
 
 def _loop(run: _Run, env: TimedEnv, agent: Agent, stop: _StopFlag, bar) -> None:
-    """Episodes until ``steps`` (see the module docstring); one row per finished episode."""
+    """Episodes until ``steps`` (see the module docstring); one row per finished episode, and
+    one for the episode a device error ends (see :func:`_on_device_error`)."""
     p, c = run.p, run.c
     if c.steps >= p.steps or stop.signal is not None:  # a resume with nothing left to do
         run.status = "completed" if stop.signal is None else INTERRUPTED
@@ -352,50 +354,93 @@ def _loop(run: _Run, env: TimedEnv, agent: Agent, stop: _StopFlag, bar) -> None:
     next_ckpt = (c.steps // p.checkpoint_every + 1) * p.checkpoint_every
     with (run.dir / "episodes.csv").open("a", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=EPISODE_COLUMNS)
-        obs, info = _segment_reset(run, env, agent)
-        ep_return, ep_len, steps = 0.0, 0, c.steps
-        while True:
-            action = agent.act(obs, info)
-            for device, command in agent.commands().items():
-                env.command(device, command)
-            obs, reward, term, trunc, info = env.step(action)
-            steps, ep_return, ep_len = steps + 1, ep_return + reward, ep_len + 1
-            reason = info.get("reason") or ""
-            if not (term or trunc) and (stop.signal is not None or steps >= limit):
-                env.hold()  # the run cuts the episode here: the robot stops now
-                trunc, reason = True, INTERRUPTED if stop.signal is not None else "end of run"
-            agent.observe(obs, action, reward, term, trunc, info)  # a cut bootstraps
-            run.timing.add(info)
-            done = term or trunc
-            if agent.update_due():
-                _pause(run, env, agent, steps)
-                if not done and stop.signal is not None:  # stopped during the update
-                    done, reason = True, INTERRUPTED  # the robot is still held
-                elif not done:
-                    obs, info = env.resume()
-            if not done:
-                continue
-            c.steps, c.episodes = steps, c.episodes + 1
-            _finish_episode(run, env, writer, fh, ep_return, ep_len, reason, info)
-            bar.update(ep_len)
-            bar.set_postfix(episodes=c.episodes, ret=f"{np.mean(run.returns[-10:]):.3f}",
-                            missed=run.timing.missed, pauses=c.pauses)
-            ep_return, ep_len = 0.0, 0
-            final = stop.signal is not None or steps >= p.steps
-            if final or steps >= next_ckpt:
-                _sync(fh)
-                _fold_clock(run, env)
-                run.checkpoint()
-                next_ckpt = (steps // p.checkpoint_every + 1) * p.checkpoint_every
-                if final:
-                    break
-                obs, info = _segment_reset(run, env, agent)
-            else:
-                obs, info = _reset(run, env, agent, None)
+        ep = _Episode(c.steps)
+        try:
+            _episodes(run, env, agent, stop, bar, fh, writer, ep, limit, next_ckpt)
+        except DeviceError as exc:
+            _on_device_error(run, env, fh, writer, ep, exc)
+            raise
     run.status = INTERRUPTED if stop.signal is not None else "completed"
     if stop.signal is not None:
         log.warning("interrupted by %s at step %d; resume with: taskforge run resume=%s",
                     signal.Signals(stop.signal).name, c.steps, run.dir)
+
+
+@dataclass
+class _Episode:
+    """The episode in progress (what a device error must not lose)."""
+
+    steps: int  #: total steps of the run so far, this episode's included
+    ep_return: float = 0.0
+    ep_len: int = 0
+
+
+def _on_device_error(run: _Run, env: TimedEnv, fh, writer, ep: _Episode,
+                     exc: DeviceError) -> None:
+    """A device failed mid-run: the episode in progress gets its row (reason ``device error:
+    ...``), and a checkpoint keeps everything learnt, so that ``resume=`` after the repair
+    continues from here. The original error is re-raised by the caller, whatever happens here."""
+    c = run.c
+    try:
+        if ep.ep_len:
+            c.steps, c.episodes = ep.steps, c.episodes + 1
+            _finish_episode(run, env, writer, fh, ep.ep_return, ep.ep_len,
+                            f"device error: {exc}", {})
+        _sync(fh)
+        _fold_clock(run, env)
+        run.checkpoint()
+        log.warning("device error at step %d; after fixing it, resume with: taskforge run "
+                    "resume=%s", c.steps, run.dir)
+    except Exception as inner:  # the device error is what the user must see
+        log.error("could not save the run after the device error: %s: %s",
+                  type(inner).__name__, inner)
+
+
+def _episodes(run: _Run, env: TimedEnv, agent: Agent, stop: _StopFlag, bar, fh, writer,
+              ep: _Episode, limit: int, next_ckpt: int) -> None:
+    """The run's episodes until ``steps``; ``ep`` tracks the one in progress."""
+    p, c = run.p, run.c
+    obs, info = _segment_reset(run, env, agent)
+    while True:
+        action = agent.act(obs, info)
+        for device, command in agent.commands().items():
+            env.command(device, command)
+        obs, reward, term, trunc, info = env.step(action)
+        ep.steps, ep.ep_return, ep.ep_len = ep.steps + 1, ep.ep_return + reward, ep.ep_len + 1
+        steps = ep.steps
+        reason = info.get("reason") or ""
+        if not (term or trunc) and (stop.signal is not None or steps >= limit):
+            env.hold()  # the run cuts the episode here: the robot stops now
+            trunc, reason = True, INTERRUPTED if stop.signal is not None else "end of run"
+        agent.observe(obs, action, reward, term, trunc, info)  # a cut bootstraps
+        run.timing.add(info)
+        done = term or trunc
+        if agent.update_due():
+            _pause(run, env, agent, steps)
+            if not done and stop.signal is not None:  # stopped during the update
+                done, reason = True, INTERRUPTED  # the robot is still held
+            elif not done:
+                obs, info = env.resume()
+        if not done:
+            continue
+        c.steps, c.episodes = steps, c.episodes + 1
+        ep_len, ep.ep_len = ep.ep_len, 0
+        _finish_episode(run, env, writer, fh, ep.ep_return, ep_len, reason, info)
+        bar.update(ep_len)
+        bar.set_postfix(episodes=c.episodes, ret=f"{np.mean(run.returns[-10:]):.3f}",
+                        missed=run.timing.missed, pauses=c.pauses)
+        ep.ep_return = 0.0
+        final = stop.signal is not None or steps >= p.steps
+        if final or steps >= next_ckpt:
+            _sync(fh)
+            _fold_clock(run, env)
+            run.checkpoint()
+            next_ckpt = (steps // p.checkpoint_every + 1) * p.checkpoint_every
+            if final:
+                break
+            obs, info = _segment_reset(run, env, agent)
+        else:
+            obs, info = _reset(run, env, agent, None)
 
 
 def _segment_reset(run: _Run, env: TimedEnv, agent: Agent):
@@ -491,7 +536,25 @@ def _tensorboard(run_dir: Path, purge_step: int, resume: bool):
     checkpoint (steps from ``purge_step``) are dropped."""
     from torch.utils.tensorboard import SummaryWriter
 
+    if resume:
+        _after_older_event_files(run_dir / "tb")
     return SummaryWriter(str(run_dir / "tb"), purge_step=purge_step if resume else None)
+
+
+def _after_older_event_files(tb_dir: Path) -> None:
+    """Wait (at most a second) until a new event file sorts after the existing ones.
+
+    TensorBoard reads a directory's event files in name order, and the purge of a resume only
+    works if its file comes last. The names start with the creation second, then the host, the
+    pid and a per-process counter, so two files of one process in one second sort by that
+    counter as text ("...pid.10" before "...pid.9"): a new second makes the order certain."""
+    newest = 0
+    for f in tb_dir.glob("events.out.tfevents.*"):
+        stamp = f.name.split(".")[3]
+        newest = max(newest, int(stamp)) if stamp.isdigit() else newest
+    wait = newest + 1 - time.time()
+    if 0 < wait <= 1.0:
+        time.sleep(wait)
 
 
 def _progress(p: RunParams, initial: int):

@@ -188,3 +188,65 @@ def test_failed_runs_say_why_in_run_json(tmp_path):
         run(tmp_path, "agent.position=dxl.pos", steps=10)
     meta = json.loads((tmp_path / "run.json").read_text())
     assert meta["status"] == "failed" and "dxl.pos" in meta["error"]
+
+
+# -- a device error mid-run -----------------------------------------------------------------------
+def _failing_step(monkeypatch, at_call):
+    from taskforge.env import TimedEnv
+    from taskforge.errors import DeviceError
+
+    real, calls = TimedEnv.step, []
+
+    def step(self, action):
+        calls.append(1)
+        if len(calls) == at_call:
+            raise DeviceError("serial:///dev/ttyUSB0", "no status packet for 0.25 s")
+        return real(self, action)
+
+    monkeypatch.setattr(TimedEnv, "step", step)
+
+
+def test_a_device_error_logs_the_episode_it_ends_and_checkpoints(tmp_path, monkeypatch):
+    from taskforge.errors import DeviceError
+
+    _failing_step(monkeypatch, at_call=131)  # 30 steps into the third 50-step episode
+    with pytest.raises(DeviceError, match="no status packet"):
+        run(tmp_path, "checkpoint_every=1000", steps=400)
+    got = rows(tmp_path)
+    assert [r["length"] for r in got] == ["50", "50", "30"]
+    assert got[-1]["reason"].startswith("device error: device on serial:///dev/ttyUSB0")
+    assert got[-1]["total_steps"] == "130"
+    meta = json.loads((tmp_path / "run.json").read_text())
+    assert meta["status"] == "failed" and "no status packet" in meta["error"]
+    assert meta["episodes"] == 3 and meta["total_steps"] == 130
+    found = latest_checkpoint(tmp_path)
+    assert found is not None and found[1].steps == 130 and found[1].episodes == 3
+    assert "resume with: taskforge run resume=" in (tmp_path / "run.log").read_text()
+
+    monkeypatch.undo()  # the cable is back
+    summary = resume(tmp_path)
+    assert summary["status"] == "completed"
+    after = rows(tmp_path)
+    assert after[:3] == got  # nothing lost, nothing moved aside
+    assert [int(r["episode"]) for r in after] == list(range(1, len(after) + 1))
+    assert int(after[-1]["total_steps"]) >= 400
+    assert not (tmp_path / "episodes.discarded.csv").exists()
+
+
+def test_a_device_error_between_episodes_adds_no_row(tmp_path, monkeypatch):
+    from taskforge.env import TimedEnv
+    from taskforge.errors import DeviceError
+
+    real, calls = TimedEnv.reset, []
+
+    def reset(self, **kw):
+        calls.append(1)
+        if len(calls) == 3:
+            raise DeviceError("serial:///dev/ttyUSB0", "port vanished")
+        return real(self, **kw)
+
+    monkeypatch.setattr(TimedEnv, "reset", reset)
+    with pytest.raises(DeviceError, match="port vanished"):
+        run(tmp_path, steps=400)
+    assert [r["length"] for r in rows(tmp_path)] == ["50", "50"]
+    assert latest_checkpoint(tmp_path)[1].episodes == 2
