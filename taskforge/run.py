@@ -22,6 +22,10 @@ episode is logged with reason ``end of run``). SIGINT or SIGTERM ends the curren
 (the robot is held safe; the row's reason is ``interrupted``), writes a checkpoint and returns
 with status ``interrupted``; ``taskforge run resume=<dir>`` continues. After SIGKILL, a resume
 continues from the last checkpoint (see :mod:`taskforge.checkpoint` for the rows after it).
+A device error (a lost port, a device fault) ends the current episode with a row whose reason
+is ``device error: <the error>``, writes a checkpoint and fails the run with that error; after
+the repair, ``resume=`` continues from there with nothing lost (the cut episode's last
+transition is not bootstrapped).
 
 Re-seeding: the env is reset with ``seed`` at the start and with a seed drawn from
 ``(seed, checkpoint index)`` after every checkpoint, on the simulated clock restarting the
