@@ -124,3 +124,15 @@ def test_wall_lifecycle_fails_a_driver_whose_fields_are_out_of_order(register):
     with pytest.raises(AssertionError):
         testing.check_wall_lifecycle("dxl_x_review_swapped", contract.DEVICE_CONFIG,
                                      cycles=5, timeout=5.0)
+
+
+# -- counters the runtime cannot carry ------------------------------------------------------------
+class BadStatKeysDxlX(DxlX):
+    stat_keys = ("ok", "watchdog_trips")  # "ok" is a standard counter already
+
+
+def test_device_fields_check_fails_stat_keys_the_runtime_cannot_carry(register):
+    contract = _plugin_contract()
+    register("dxl_x_review_stat_keys", BadStatKeysDxlX)
+    with pytest.raises(AssertionError, match="stat_keys: driver counter 'ok' is already"):
+        testing.check_device_fields("dxl_x_review_stat_keys", contract.DEVICE_CONFIG)

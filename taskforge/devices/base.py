@@ -114,6 +114,9 @@ class Device(abc.ABC):
     #: ``polled``: the loop starts each read-write cycle on its own schedule (Dynamixel);
     #: ``streamed``: the device pushes packets at its own rate (UR5, Create 2).
     schedule: ClassVar[Literal["polled", "streamed"]] = "polled"
+    #: counters of the driver's ``stats`` beyond ``runtime.shm.DRIVER_STAT_KEYS`` that the
+    #: wall-clock runtime mirrors into telemetry and ``timing.json`` (a plugin's own counters)
+    stat_keys: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, params: Any, *, name: str):
         self.params = params

@@ -56,8 +56,11 @@ __all__ = [
 #: Prefix of every segment name (``/dev/shm/tf_<owner pid>_<random>``), so leaks are recognizable.
 NAME_PREFIX = "tf_"
 
-#: Keys of :attr:`Driver.stats` mirrored into the status area (other keys are not mirrored: the
-#: layout is fixed). The union of what the drivers count; a driver uses the names that apply.
+#: Keys of :attr:`Driver.stats` mirrored into the status area of every channel: the union of what
+#: the built-in drivers count; a driver uses the names that apply. A device whose driver counts
+#: more (a plugin's) declares them in ``Device.stat_keys``; they become the channel's
+#: :attr:`ChannelLayout.extra_stats` (at most :data:`MAX_EXTRA_STATS`). Other keys are not
+#: mirrored.
 DRIVER_STAT_KEYS: tuple[str, ...] = (
     "ok",
     "packets",
@@ -88,11 +91,14 @@ LOOP_COUNTER_KEYS: tuple[str, ...] = ("cycles", "safe_commands", "stale_commands
 COUNTER_KEYS: tuple[str, ...] = DRIVER_STAT_KEYS + LOOP_COUNTER_KEYS
 #: Float gauges written by the device loop: the phase lead in use and the last cycle's time (s).
 GAUGE_KEYS: tuple[str, ...] = ("lead", "last_cycle")
+#: Driver counters a channel can carry beyond :data:`DRIVER_STAT_KEYS`, and the bytes of a name.
+MAX_EXTRA_STATS = 16
+STAT_NAME_BYTES = 32
 
 MESSAGE_BYTES = 480
 PORT_BYTES = 120
 
-_MAGIC = 0x7446_6368_616E_0001  # "tFchan" v1
+_MAGIC = 0x7446_6368_616E_0002  # "tFchan" v2 (v2: extra driver counters)
 
 
 class LoopState(enum.IntEnum):
@@ -109,23 +115,41 @@ class ChannelLayout:
     n_fields: int  #: packet fields after the timestamp
     n_command: int  #: command values
     capacity: int  #: ring rows
+    #: driver counters mirrored beyond :data:`DRIVER_STAT_KEYS` (``Device.stat_keys``)
+    extra_stats: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.n_fields < 0 or self.n_command < 0 or self.capacity < 1:
             raise ValueError(f"invalid channel layout {self}")
+        object.__setattr__(self, "extra_stats", tuple(self.extra_stats))
+        _check_extra_stats(self.extra_stats)
+
+
+def _check_extra_stats(names: tuple[str, ...]) -> None:
+    if len(names) > MAX_EXTRA_STATS:
+        raise ValueError(f"at most {MAX_EXTRA_STATS} extra driver counters, got {len(names)}")
+    for name in names:
+        if not (isinstance(name, str) and name.isidentifier() and name.isascii()
+                and len(name) <= STAT_NAME_BYTES):
+            raise ValueError(f"a driver counter name must be an ASCII identifier of at most "
+                             f"{STAT_NAME_BYTES} characters, got {name!r}")
+        if name in COUNTER_KEYS:
+            raise ValueError(f"driver counter {name!r} is already a standard counter")
+    if len(set(names)) != len(names):
+        raise ValueError(f"driver counter names repeat: {list(names)}")
 
 
 # -- int64 header words -----------------------------------------------------------------------
 _H_MAGIC, _H_NFIELDS, _H_NCMD, _H_CAP = 0, 1, 2, 3
 _H_COUNT, _H_CMD_SEQ, _H_SCHED_SEQ, _H_STOP = 4, 5, 6, 7
 _H_STATE, _H_MSG_LEN, _H_PORT_LEN, _H_PID = 8, 9, 10, 11
-_H_COUNTERS = 12
-_N_HEADER = _H_COUNTERS + len(COUNTER_KEYS)
+_H_NEXTRA = 12
+_H_COUNTERS = 13
+_N_HEADER = _H_COUNTERS + len(COUNTER_KEYS) + MAX_EXTRA_STATS
 # -- float64 words ----------------------------------------------------------------------------
 _F_T0, _F_PERIOD, _F_CMD_T = 0, 1, 2
 _F_GAUGES = 3
 _F_CMD = _F_GAUGES + len(GAUGE_KEYS)
-_COUNTER_INDEX = {k: _H_COUNTERS + i for i, k in enumerate(COUNTER_KEYS)}
 _GAUGE_INDEX = {k: _F_GAUGES + i for i, k in enumerate(GAUGE_KEYS)}
 
 _RETRIES = 1000
@@ -141,12 +165,21 @@ def _offsets(layout: ChannelLayout) -> dict[str, tuple[int, int]]:
         ("rows", 8 * layout.capacity * (1 + layout.n_fields)),
         ("msg", MESSAGE_BYTES),
         ("port", PORT_BYTES),
+        ("names", MAX_EXTRA_STATS * STAT_NAME_BYTES),
     ]
     out, pos = {}, 0
     for key, size in sizes:
         out[key] = (pos, pos + size)
         pos += size
     return out
+
+
+def _read_names(shm: shared_memory.SharedMemory, start: int, n: int) -> tuple[str, ...]:
+    out = []
+    for i in range(n):
+        raw = bytes(shm.buf[start + i * STAT_NAME_BYTES:start + (i + 1) * STAT_NAME_BYTES])
+        out.append(raw.rstrip(b"\0").decode("ascii", "replace"))
+    return tuple(out)
 
 
 def _encode_bounded(text: str, limit: int) -> bytes:
@@ -182,6 +215,11 @@ class SharedChannel:
         self._mv_rows = view("rows")
         self._mv_msg = view("msg")
         self._mv_port = view("port")
+        self._mv_names = view("names")
+        #: header index of every counter: the standard ones, then the layout's extra ones
+        self._counter_index = {k: _H_COUNTERS + i
+                               for i, k in enumerate(COUNTER_KEYS + layout.extra_stats)}
+        self._stat_keys = DRIVER_STAT_KEYS + layout.extra_stats
         # memoryview casts: fastest scalar access from Python (plain int / float objects)
         self._h = self._mv_header.cast("q")
         self._f = self._mv_floats.cast("d")
@@ -195,10 +233,11 @@ class SharedChannel:
 
     # -- lifecycle --------------------------------------------------------------------------
     @classmethod
-    def create(cls, n_fields: int, n_command: int, capacity: int) -> SharedChannel:
+    def create(cls, n_fields: int, n_command: int, capacity: int,
+               extra_stats: Sequence[str] = ()) -> SharedChannel:
         """A new zeroed channel owned by the calling process (it unlinks it on close)."""
-        layout = ChannelLayout(int(n_fields), int(n_command), int(capacity))
-        size = _offsets(layout)["port"][1]
+        layout = ChannelLayout(int(n_fields), int(n_command), int(capacity), tuple(extra_stats))
+        size = _offsets(layout)["names"][1]
         while True:
             name = f"{NAME_PREFIX}{os.getpid()}_{secrets.token_hex(6)}"
             try:
@@ -210,6 +249,10 @@ class SharedChannel:
         ch._h[_H_NFIELDS] = layout.n_fields
         ch._h[_H_NCMD] = layout.n_command
         ch._h[_H_CAP] = layout.capacity
+        for i, key in enumerate(layout.extra_stats):
+            start = i * STAT_NAME_BYTES
+            ch._mv_names[start:start + len(key)] = key.encode("ascii")
+        ch._h[_H_NEXTRA] = len(layout.extra_stats)
         ch._h[_H_STATE] = int(LoopState.STARTING)
         ch._h[_H_MAGIC] = _MAGIC
         return ch
@@ -225,13 +268,16 @@ class SharedChannel:
             try:
                 if h[_H_MAGIC] != _MAGIC:
                     raise ValueError(f"shared memory {name!r} is not a taskforge channel")
-                found = ChannelLayout(h[_H_NFIELDS], h[_H_NCMD], h[_H_CAP])
+                sizes = (h[_H_NFIELDS], h[_H_NCMD], h[_H_CAP])
+                n_extra = h[_H_NEXTRA]
             finally:
                 h.release()
+            bare = ChannelLayout(*sizes)
+            if not 0 <= n_extra <= MAX_EXTRA_STATS or shm.size < _offsets(bare)["names"][1]:
+                raise ValueError(f"channel {name!r} is truncated or corrupt")
+            found = ChannelLayout(*sizes, _read_names(shm, _offsets(bare)["names"][0], n_extra))
             if layout is not None and found != layout:
                 raise ValueError(f"channel {name!r} has layout {found}, expected {layout}")
-            if shm.size < _offsets(found)["port"][1]:
-                raise ValueError(f"channel {name!r} is truncated")
         except BaseException:
             shm.close()
             raise
@@ -256,6 +302,7 @@ class SharedChannel:
             self._mv_rows,
             self._mv_msg,
             self._mv_port,
+            self._mv_names,
         ):
             mv.release()
         try:
@@ -462,19 +509,20 @@ class SharedChannel:
 
     def set_counter(self, key: str, value: int) -> None:
         """Set one of :data:`COUNTER_KEYS` (single writer: the device loop)."""
-        self._h[_COUNTER_INDEX[key]] = value
+        self._h[self._counter_index[key]] = value
 
     def mirror_stats(self, stats: Mapping[str, int]) -> None:
-        """Copy the known keys of a Driver's ``stats`` into the counters."""
-        h = self._h
-        for key in DRIVER_STAT_KEYS:
+        """Copy the known keys of a Driver's ``stats`` (the standard ones and the layout's
+        extra ones) into the counters."""
+        h, index = self._h, self._counter_index
+        for key in self._stat_keys:
             v = stats.get(key)
             if v is not None:
-                h[_COUNTER_INDEX[key]] = int(v)
+                h[index[key]] = int(v)
 
     def counters(self) -> dict[str, int]:
         h = self._h
-        return {k: h[i] for k, i in _COUNTER_INDEX.items()}
+        return {k: h[i] for k, i in self._counter_index.items()}
 
     def set_gauge(self, key: str, value: float) -> None:
         self._f[_GAUGE_INDEX[key]] = value

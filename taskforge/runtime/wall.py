@@ -154,8 +154,10 @@ class WallRuntime(Runtime):
             now = monotonic()
             layouts = []
             for d, period, cap in zip(self._devices, self._periods, self._capacities, strict=True):
-                layout = ChannelLayout(len(d.packet_fields), len(d.command_fields), cap)
-                ch = SharedChannel.create(layout.n_fields, layout.n_command, layout.capacity)
+                layout = ChannelLayout(len(d.packet_fields), len(d.command_fields), cap,
+                                       tuple(d.stat_keys))
+                ch = SharedChannel.create(layout.n_fields, layout.n_command, layout.capacity,
+                                          layout.extra_stats)
                 self._res.channels.append(ch)
                 ch.set_schedule(now, period)
                 layouts.append(layout)
@@ -310,7 +312,8 @@ class WallRuntime(Runtime):
 
     def telemetry(self) -> dict:
         """``{device name: counters}``: the driver's stats (:data:`~taskforge.runtime.shm.
-        DRIVER_STAT_KEYS`), the loop's ``cycles``, ``safe_commands``, ``stale_commands``,
+        DRIVER_STAT_KEYS` and the device's ``stat_keys``), the loop's ``cycles``, ``safe_commands``,
+        ``stale_commands``,
         ``late_cycles``, and ``lead`` (s). After close: the values at close."""
         if self._closed or not self._started:
             return dict(self._final_telemetry)

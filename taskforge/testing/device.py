@@ -184,6 +184,18 @@ def _check_specs(device_type: str, specs: Any, what: str) -> None:
         _fail(f"{device_type}: {what} repeat the names {dup}")
 
 
+def _check_stat_keys(device_type: str, keys: Any) -> None:
+    """``stat_keys``: the driver counters beyond the standard ones, as the runtime can carry."""
+    from taskforge.runtime.shm import ChannelLayout
+
+    if not isinstance(keys, tuple):
+        _fail(f"{device_type}: stat_keys must be a tuple of counter names, got {keys!r}")
+    try:
+        ChannelLayout(1, 1, 1, keys)
+    except ValueError as exc:
+        _fail(f"{device_type}: stat_keys: {exc}")
+
+
 def _filter(device: Any, command: Command, packet: tuple | None) -> Command:
     return tuple(device.filter(tuple(command), packet))
 
@@ -201,6 +213,7 @@ def check_device_fields(device_type: str, config: Mapping[str, Any] | None = Non
     _check_specs(device_type, cls.command_fields, "command_fields")
     if cls.schedule not in ("polled", "streamed"):
         _fail(f"{device_type}: schedule must be 'polled' or 'streamed', not {cls.schedule!r}")
+    _check_stat_keys(device_type, getattr(cls, "stat_keys", ()))
     for k, spec in enumerate(cls.packet_fields):
         if device.field_index(spec.name) != k + 1:
             _fail(f"{device_type}: field_index({spec.name!r}) is "

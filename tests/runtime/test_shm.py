@@ -207,3 +207,44 @@ def test_owner_close_unlinks_and_is_idempotent():
     ch.close()
     assert ch.closed
     assert not os.path.exists(path)
+
+
+# -- extra driver counters (Device.stat_keys) --------------------------------------------------
+def test_extra_driver_counters_are_mirrored_and_named_across_attach():
+    ch = SharedChannel.create(2, 1, 4, extra_stats=("watchdog_trips", "brownouts"))
+    try:
+        other = SharedChannel.attach(ch.name)  # the names come from the segment itself
+        try:
+            assert other.layout.extra_stats == ("watchdog_trips", "brownouts")
+            other.mirror_stats({"ok": 5, "watchdog_trips": 2, "brownouts": 1, "unknown": 9})
+            got = ch.counters()
+            assert got["ok"] == 5 and got["watchdog_trips"] == 2 and got["brownouts"] == 1
+            assert "unknown" not in got
+        finally:
+            other.close()
+        with pytest.raises(ValueError, match="has layout"):
+            SharedChannel.attach(ch.name, ChannelLayout(2, 1, 4))
+    finally:
+        ch.close()
+
+
+def test_a_channel_without_extras_has_only_the_standard_counters(channel):
+    from taskforge.runtime.shm import COUNTER_KEYS
+
+    channel.mirror_stats({"watchdog_trips": 3, "ok": 1})
+    assert tuple(channel.counters()) == COUNTER_KEYS
+
+
+@pytest.mark.parametrize(
+    ("names", "match"),
+    [
+        (("ok",), "already a standard counter"),
+        (("a", "a"), "repeat"),
+        (("not a name",), "ASCII identifier"),
+        (("x" * 33,), "ASCII identifier"),
+        (tuple(f"c{i}" for i in range(17)), "at most 16"),
+    ],
+)
+def test_bad_extra_counter_names_are_refused(names, match):
+    with pytest.raises(ValueError, match=match):
+        ChannelLayout(1, 1, 1, names)

@@ -138,6 +138,7 @@ class DxlX(Device):
 
     Params = DxlXParams
     schedule = "polled"
+    stat_keys = ("watchdog_trips",)  # the driver's counter beyond taskforge's standard ones
     packet_fields = (
         FieldSpec("position_rad", "rad", -math.pi, math.pi, "Present Position (132), one turn"),
         FieldSpec("velocity_rad_s", "rad/s", -MAX_RAD_S, MAX_RAD_S, "Present Velocity (128)"),

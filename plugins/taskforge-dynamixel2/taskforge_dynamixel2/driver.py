@@ -31,8 +31,9 @@ from taskforge_dynamixel2 import units
 SETUP_ATTEMPTS = 10
 #: EEPROM bytes read at set-up (0..63: everything up to Shutdown)
 EEPROM_LENGTH = 64
-#: Keys of :attr:`DxlXDriver.stats`. All but ``watchdog_trips`` are among the keys taskforge's
-#: wall-clock runtime mirrors into its telemetry (``taskforge.runtime.shm.DRIVER_STAT_KEYS``).
+#: Keys of :attr:`DxlXDriver.stats`. All but ``watchdog_trips`` are among taskforge's standard
+#: counters (``taskforge.runtime.shm.DRIVER_STAT_KEYS``); ``watchdog_trips`` is declared in
+#: ``DxlX.stat_keys`` so that the wall-clock runtime mirrors it into telemetry too.
 STAT_KEYS = (
     "ok",
     "timeouts",

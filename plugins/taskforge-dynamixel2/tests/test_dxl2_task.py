@@ -156,6 +156,7 @@ def test_wall_clock_through_the_pty_server_and_the_real_driver():
     tel = telemetry["dxl"]
     assert tel["ok"] >= 100  # 4 read-write cycles per step; at least half of them ok
     assert tel["cycles"] >= tel["ok"]
+    assert tel["watchdog_trips"] == 0  # the plugin's own counter (DxlX.stat_keys) is mirrored
     # the agent moved the horn toward the target: the last distance is well below the first
     first, last = trace[0][0], trace[-1][0]
     assert abs(last[2] - last[0]) < max(0.1, 0.5 * abs(first[2] - first[0]))
@@ -171,3 +172,4 @@ def test_taskforge_run_on_the_wall_clock_writes_its_timing(tmp_path):
     assert abs(timing["mean_cycle_ms"] - 40.0) < 5.0
     dxl = timing["devices"]["dxl"]
     assert dxl["ok"] > 100 and dxl["cycles"] >= dxl["ok"]
+    assert dxl["watchdog_trips"] == 0
