@@ -44,6 +44,8 @@ ERR_RANGE = 0x08
 ERR_CHECKSUM = 0x10
 ERR_OVERLOAD = 0x20
 ERR_INSTRUCTION = 0x40
+#: Bit 7 of the error byte is always 0 (e-Manual): a status with it set is corrupt.
+ERR_NEVER_SET = 0x80
 
 _ERROR_BITS: tuple[tuple[int, str], ...] = (
     (ERR_INPUT_VOLTAGE, "input_voltage"),
@@ -207,8 +209,12 @@ def decode_instruction(frame: bytes) -> InstructionPacket:
 
 
 def decode_status(frame: bytes) -> StatusPacket:
-    """Decode exactly one status frame; :class:`ProtocolError` if it is not valid."""
-    return StatusPacket(*_split_frame(frame, broadcast=False))
+    """Decode exactly one status frame; :class:`ProtocolError` if it is not valid (also when the
+    error byte has bit 7 set, which a servo never sends: a corruption that passed the checksum)."""
+    packet = StatusPacket(*_split_frame(frame, broadcast=False))
+    if packet.error & ERR_NEVER_SET:
+        raise ProtocolError("status error byte has bit 7 set (always 0 on the servo)", frame)
+    return packet
 
 
 # -- stream framing -------------------------------------------------------------------------
@@ -220,8 +226,10 @@ class PacketReader:
     and searches for the next ``FF FF`` header, so noise costs at most the packets it overlaps.
     An ``FF`` where the ID should be (``FF FF FF 01 ...``) is treated as an extra header byte.
 
-    Counters: ``packets`` (returned), ``checksum_errors``, ``length_errors`` and
-    ``discarded_bytes`` (bytes skipped while searching for a header or resyncing).
+    Counters: ``packets`` (returned), ``checksum_errors``, ``length_errors``, ``bad_error_bytes``
+    (status frames with a valid checksum but bit 7 of the error byte set, which a servo never
+    sends: refused like a bad checksum) and ``discarded_bytes`` (bytes skipped while searching
+    for a header or resyncing).
     """
 
     def __init__(self, kind: Literal["status", "instruction"]):
@@ -235,7 +243,9 @@ class PacketReader:
         self.packets = 0
         self.checksum_errors = 0
         self.length_errors = 0
+        self.bad_error_bytes = 0
         self.discarded_bytes = 0
+        self._never_set = ERR_NEVER_SET if kind == "status" else 0
 
     @property
     def pending(self) -> int:
@@ -285,6 +295,9 @@ class PacketReader:
                 skip = (sum(buf[pos + 2 : end]) & 0xFF) != 0xFF
                 if skip:
                     self.checksum_errors += 1
+                elif buf[pos + 4] & self._never_set:
+                    self.bad_error_bytes += 1
+                    skip = True
                 else:
                     params = bytes(buf[pos + 5 : end - 1])
                     out.append(self._make(buf[pos + 2], buf[pos + 4], params))

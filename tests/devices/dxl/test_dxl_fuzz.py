@@ -132,7 +132,7 @@ def _fields(packet: p1.InstructionPacket) -> tuple[int, int, bytes]:
 
 
 # -- 2. mutated streams -------------------------------------------------------------------------
-STATUS = st.builds(p1.StatusPacket, st.integers(0, p1.MAX_ID), st.integers(0, 0xFF),
+STATUS = st.builds(p1.StatusPacket, st.integers(0, p1.MAX_ID), st.integers(0, 0x7F),
                    st.binary(max_size=40))
 INSTRUCTION = st.builds(p1.InstructionPacket, st.integers(0, p1.MAX_ID) | st.just(0xFE),
                         st.integers(0, 0xFF), st.binary(max_size=40))
@@ -214,7 +214,7 @@ def test_mutated_instruction_streams(stream):
 
 
 #: Params without FF and ids below 0xFE: the only FF FF of such a stream is a header.
-CLEAN_STATUS = st.builds(p1.StatusPacket, st.integers(0, p1.MAX_ID), st.integers(0, 0xFF),
+CLEAN_STATUS = st.builds(p1.StatusPacket, st.integers(0, p1.MAX_ID), st.integers(0, 0x7F),
                          st.binary(max_size=40).map(lambda b: b.replace(b"\xff", b"\x7f")))
 
 
@@ -269,7 +269,7 @@ def test_instruction_framer_resync_bound(garbage, packets):
 
 # -- 4. round trips over the whole domain ------------------------------------------------------
 @FUZZ
-@given(dxl_id=st.integers(0, p1.MAX_ID), error=st.integers(0, 0xFF),
+@given(dxl_id=st.integers(0, p1.MAX_ID), error=st.integers(0, 0x7F),
        params=st.binary(max_size=p1.MAX_PARAMS), cuts=st.lists(st.integers(0, 300), max_size=4))
 def test_status_round_trip_whole_domain(dxl_id, error, params, cuts):
     frame = p1.encode_status(dxl_id, error, params)
@@ -280,6 +280,22 @@ def test_status_round_trip_whole_domain(dxl_id, error, params, cuts):
     assert [pk for c in _chunks(frame, cuts) for pk in reader.feed(c)] == [packet]
     assert reader.pending == 0 and reader.discarded_bytes == 0
     assert packet.errors == [n for b, n in p1._ERROR_BITS if error & b]
+
+
+@FUZZ
+@given(dxl_id=st.integers(0, p1.MAX_ID), error=st.integers(0x80, 0xFF),
+       params=st.binary(max_size=40).map(lambda b: b.replace(b"\xff", b"\x7f")))
+def test_a_status_with_error_bit_7_is_refused_though_its_checksum_is_right(dxl_id, error, params):
+    """Bit 7 of the error byte is always 0 on the servo: a checksum-valid status with it set is
+    a corruption the 8-bit sum let through, and is refused by the decoder and the reader."""
+    frame = p1.encode_status(dxl_id, error, params)
+    assert checksum_ok(frame)
+    with pytest.raises(ProtocolError, match="bit 7"):
+        p1.decode_status(frame)
+    reader = p1.PacketReader("status")
+    good = p1.encode_status(1, 0, b"ok")
+    assert reader.feed(frame + good) == [p1.StatusPacket(1, 0, b"ok")]
+    assert reader.bad_error_bytes == 1 and reader.checksum_errors == 0
 
 
 @FUZZ
