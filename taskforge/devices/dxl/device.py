@@ -88,6 +88,8 @@ class DxlMX64(Device):
 
     Params = DxlParams
     schedule = "polled"
+    #: the driver's counters beyond the standard ones (stale replies refused, alarm statuses)
+    stat_keys = ("late_replies", "alarms")
     packet_fields = (
         FieldSpec("position_rad", "rad", -math.pi, math.pi, "Present Position"),
         FieldSpec("velocity_rad_s", "rad/s", -_SPEED_MAX, _SPEED_MAX, "Present Speed"),

@@ -24,16 +24,28 @@ from taskforge.errors import DeviceError
 MODEL_MX64 = 310
 #: Attempts per start-up exchange before open() gives up.
 SETUP_ATTEMPTS = 10
+#: Status error bits of the MX-64's Alarm Shutdown the driver stops on (when Shutdown (18) has
+#: them, as its default 36 does): overheating and overload.
+ALARM_BITS = p1.ERR_OVERHEATING | p1.ERR_OVERLOAD
+#: Consecutive block reads carrying an alarm bit before the DeviceError: one is not enough, a
+#: corrupted packet that still passes the 1-byte checksum may carry the bit; two are not luck.
+ALARM_CONFIRM = 2
+#: After a lost reply, how long the next reply is watched for bytes queued behind it (a stalled
+#: line delivering its backlog at once: the first reply out is an old one).
+LATE_GRACE_S = 0.001
 STAT_KEYS = (
     "ok",
     "timeouts",
     "checksum_errors",
     "bad_replies",
     "implausible",
+    "late_replies",
+    "alarms",
     "discarded_bytes",
     "consecutive_failures",
 )
 _PORT_ERRORS = (OSError, serial.SerialException)
+_ACK_SIZE = 4 + p1.MIN_LEN  # a status packet without parameters
 
 
 class DxlDriver(Driver):
@@ -44,6 +56,16 @@ class DxlDriver(Driver):
     error, wrong id, short reply, a block that fails the plausibility checks of
     :mod:`~taskforge.devices.dxl.plausibility`), counted in :attr:`stats`. ``max_failures``
     consecutive failures, or any error of the port itself, raise :class:`DeviceError`.
+
+    Late replies: after a lost reply (a timeout) the servo's answer may still come, late, and a
+    stalled line delivers its backlog at once. A reply received while a late one is possible is
+    refused (``late_replies``, the cycle fails) when more bytes are queued behind it within
+    ``LATE_GRACE_S``; bytes waiting before a READ are dropped (``late_replies`` too).
+
+    Alarms: a status packet whose error byte has a bit of :data:`ALARM_BITS` that the servo's
+    Shutdown register (18) also has means its Alarm Shutdown turned the torque off. Each such
+    block read is counted (``alarms``); :data:`ALARM_CONFIRM` in a row (at set-up or in the
+    cycle) write goal torque 0 and raise :class:`DeviceError` naming the alarm.
 
     After ``safe_after`` consecutive failed reads the driver writes zero current on every
     failing cycle (the servo may still hear while it cannot be heard), until a read succeeds.
@@ -83,6 +105,9 @@ class DxlDriver(Driver):
         self._read_frame = p1.encode_read(dxl_id, ct.BLOCK_START, ct.BLOCK_LENGTH)
         self._checker: BlockChecker | None = None
         self._unacked = False
+        self._late_possible = False  # a reply was lost: it may still come, late
+        self._shutdown_bits = ALARM_BITS  # until the block is read: the factory Shutdown (36)
+        self._alarm_reads = 0
 
     def __getstate__(self) -> dict[str, Any]:
         # A copy never shares the open port: it must open() its own.
@@ -127,12 +152,15 @@ class DxlDriver(Driver):
         # The Status Return Level is unknown until the block is read, so this first WRITE may go
         # unacknowledged; the block read next shows whether it took effect.
         self._transact(self._write_frame("goal_torque", 0), 0)
-        block = self._setup_exchange(self._read_frame, ct.BLOCK_LENGTH).params
+        status = self._setup_exchange(self._read_frame, ct.BLOCK_LENGTH)
+        block = status.params
         model = ct.read_field(block, "model_number")
         if model != MODEL_MX64:
             raise DeviceError(
                 self.port, f"id {self.dxl_id} is model {model}, expected MX-64 ({MODEL_MX64})"
             )
+        self._shutdown_bits = ct.read_field(block, "shutdown") & ALARM_BITS
+        self._check_alarm(status.error)
         self.status_return_level = ct.read_field(block, "status_return_level")
         if ct.read_field(block, "moving_speed") != 0:
             self._setup_write("moving_speed", 0)
@@ -145,8 +173,9 @@ class DxlDriver(Driver):
         if ct.read_field(block, "torque_control_mode_enable") != 1:
             self._setup_write("torque_control_mode_enable", 1)
         # The block as set up is the reference the plausibility checks compare against.
-        reference = self._setup_exchange(self._read_frame, ct.BLOCK_LENGTH).params
-        self._checker = BlockChecker(reference, constant=self.check_constant_registers)
+        status = self._setup_exchange(self._read_frame, ct.BLOCK_LENGTH)
+        self._check_alarm(status.error)
+        self._checker = BlockChecker(status.params, constant=self.check_constant_registers)
 
     def close(self) -> None:
         """Zero goal torque, leave torque-control mode, disable torque, close the port; never
@@ -158,6 +187,16 @@ class DxlDriver(Driver):
         self._quiet(lambda: self._write_field("torque_control_mode_enable", 0))
         self._quiet(lambda: self._write_field("torque_enable", 0))
         self._close_port()
+
+    #: set by the device loop (:class:`~taskforge.runtime.device_loop.CommandGate`): every
+    #: frame goes out through it, and once it is closed, those of ``exchange`` are the safe one
+    gate: Any = None
+
+    def send_safe_now(self) -> bool:
+        """The safe WRITE at once from another thread while ``exchange`` runs: never on this
+        half-duplex bus (it would collide with the READ reply). False: the exchange's next
+        frame, which the closed gate turns into goal torque 0, is the safe command."""
+        return False
 
     def send_safe(self) -> None:
         """WRITE goal torque 0; never raises (failures are counted in :attr:`stats`)."""
@@ -175,11 +214,16 @@ class DxlDriver(Driver):
         """
         ser = self._require_open()
         try:
-            if ser.in_waiting:  # a late reply to an earlier cycle must not pass for this one
+            waiting = ser.in_waiting
+            if waiting:  # a late reply to an earlier cycle must not pass for this one
+                # (up to one acknowledgement is expected after a blind safe write)
+                if waiting > (_ACK_SIZE if self._unacked else 0):
+                    self.stats["late_replies"] += 1
                 self._resync()
             status, cause = self._transact(self._read_frame, ct.BLOCK_LENGTH)
             if status is None:
                 return self._fail(cause)
+            self._check_alarm(status.error)
             implausible = self._checker.check(status.params, time.monotonic(), status.error)
             if implausible is not None:
                 self.stats["implausible"] += 1
@@ -195,6 +239,27 @@ class DxlDriver(Driver):
             self._close_port(ser)
             raise DeviceError(self.port, f"serial port failed: {exc}") from exc
         return _fields(status)
+
+    def _check_alarm(self, error: int) -> None:
+        """Count a block read whose error byte has a shutdown alarm; the ALARM_CONFIRM-th in a
+        row writes goal torque 0 and raises DeviceError (see the class docstring)."""
+        bits = error & self._shutdown_bits
+        if not bits:
+            self._alarm_reads = 0
+            return
+        self.stats["alarms"] += 1
+        self._alarm_reads += 1
+        if self._alarm_reads < ALARM_CONFIRM:
+            return
+        self.send_safe()
+        names = " and ".join(p1.error_names(bits))
+        raise DeviceError(
+            self.port,
+            f"id {self.dxl_id} reports {names} (status error byte {error:#04x}, "
+            f"{self._alarm_reads} reads in a row): its alarm shutdown turned the torque off; "
+            f"goal torque 0 written. Remove the cause (let it cool, free the load), then "
+            f"re-enable torque or power-cycle the servo",
+        )
 
     def _fail(self, cause: str) -> None:
         self.stats["consecutive_failures"] += 1
@@ -261,22 +326,26 @@ class DxlDriver(Driver):
 
     def _send(self, frame: bytes) -> None:
         ser = self._require_open()
-        ser.write(frame)
+        if self.gate is None:
+            ser.write(frame)
+        else:
+            self.gate.write(ser.write, frame, self._write_frame("goal_torque", 0))
 
     def _receive(self, n_params: int) -> tuple[p1.StatusPacket | None, str]:
         ser = self._require_open()
         reader = self._reader
-        checksum_before = reader.checksum_errors
+        checksum_before, bad_before = reader.checksum_errors, reader.bad_error_bytes
         discarded_before = reader.discarded_bytes
         try:
             packets = self._read_packets(ser, 4 + p1.MIN_LEN + n_params, checksum_before)
         finally:
             self.stats["discarded_bytes"] += reader.discarded_bytes - discarded_before
         if not packets:
-            if reader.checksum_errors > checksum_before:
-                self.stats["checksum_errors"] += 1
+            if reader.checksum_errors > checksum_before or reader.bad_error_bytes > bad_before:
+                self.stats["checksum_errors"] += 1  # a corrupt frame (bad sum or bit 7 set)
                 return None, "checksum error"
             self.stats["timeouts"] += 1
+            self._late_possible = True
             return None, "timeout"
         if self._unacked and n_params and _is_ack(packets[0], self.dxl_id):
             # the late acknowledgement of a blind safe write: skip it, read on for ours
@@ -285,6 +354,7 @@ class DxlDriver(Driver):
                 ser, 4 + p1.MIN_LEN + n_params, reader.checksum_errors)
             if not packets:
                 self.stats["timeouts"] += 1
+                self._late_possible = True
                 return None, "timeout"
         self._unacked = False
         status = packets[0]
@@ -294,7 +364,21 @@ class DxlDriver(Driver):
                 f"unexpected reply (id {status.id}, {len(status.params)} parameter bytes, "
                 f"{len(packets)} packet(s))"
             )
+        if self._late_possible:
+            behind = self._bytes_behind(ser)
+            if behind:
+                self.stats["late_replies"] += 1
+                return None, f"late reply ({behind} more bytes queued behind it: a backlog)"
+            self._late_possible = False
         return status, ""
+
+    def _bytes_behind(self, ser: serial.Serial) -> int:
+        """Bytes received after a reply, waiting up to LATE_GRACE_S for the first of them."""
+        behind = self._reader.pending + ser.in_waiting
+        if not behind:
+            time.sleep(LATE_GRACE_S)
+            behind = self._reader.pending + ser.in_waiting
+        return behind
 
     def _read_packets(self, ser: serial.Serial, frame_size: int, checksum_before: int) -> list:
         """Read until the reader yields a packet, the deadline passes or the reply is lost."""

@@ -21,7 +21,13 @@ Behaviour choices (where the manual leaves room or the simulator simplifies):
   when it occurs, torque is latched off (Torque Enable reads 0, writes to it cannot turn it on);
   the latch clears on a write of 1 to Torque Enable or Torque Control Mode made once the
   temperature is back at or under the limit. A forced condition never clears. ERR_INPUT_VOLTAGE
-  is reported when the model's voltage is outside the voltage limits; overload is not simulated.
+  is reported when the model's voltage is outside the voltage limits.
+* Overload. Not simulated from the physics; ``force_overload`` (the protocol server's
+  ``overload`` fault) sets ERR_OVERLOAD in every status packet and, if Shutdown (18) has that bit
+  (the default 36 has both), latches torque off exactly as overheating does; it never clears.
+  The e-Manual's Alarm Shutdown resets Torque Limit (34) to 0 instead ("the motor output becomes
+  0 %"); this emulator latches Torque Enable. Either way the horn gets no torque and Goal Torque
+  writes do not move it.
 * Bad checksums. The server frames the stream itself (not with ``PacketReader``, which drops such
   frames): a frame with a bad checksum is consumed whole (by its LEN) and, if it carries this
   servo's id, answered with an empty status carrying ERR_CHECKSUM (plus the condition bits); it is
@@ -91,10 +97,12 @@ class ControlTable:
         *,
         dxl_id: int = 1,
         force_overheat: bool = False,
+        force_overload: bool = False,
         on_goal_torque: Callable[[float, float], None] | None = None,
     ):
         self.model = model if model is not None else MX64Model()
         self.force_overheat = force_overheat
+        self.force_overload = force_overload
         self.on_goal_torque = on_goal_torque
         self.memory = bytearray(ct.TABLE_SIZE)
         self._t: float | None = None
@@ -133,9 +141,22 @@ class ControlTable:
         return self.force_overheat or self.model.temperature_c > self.field("temperature_limit")
 
     @property
+    def overloaded(self) -> bool:
+        return self.force_overload
+
+    @property
     def shutdown_latched(self) -> bool:
-        """Torque is off because of an overheating shutdown (see the module docstring)."""
+        """Torque is off because of an alarm shutdown (see the module docstring)."""
         return self._latched
+
+    def force(self, *, overheat: bool | None = None, overload: bool | None = None) -> None:
+        """Force a device fault condition on (or off) now; its alarm shutdown, if Shutdown (18)
+        has the bit, takes effect at once (not only at the next model step)."""
+        if overheat is not None:
+            self.force_overheat = overheat
+        if overload is not None:
+            self.force_overload = overload
+        self._update_safety()
 
     def goal_current_ma(self) -> float:
         """The current the model is driven with (0 outside torque control mode)."""
@@ -144,8 +165,13 @@ class ControlTable:
         cap = min(self.field("torque_limit"), self.field("max_torque")) * units.MA_PER_TORQUE_UNIT
         return max(-cap, min(cap, units.goal_torque_to_ma(self.field("goal_torque"))))
 
+    def _alarms(self) -> int:
+        """The alarm bits (overheating, overload) whose condition holds now."""
+        return (p1.ERR_OVERHEATING if self.overheated else 0) | (
+            p1.ERR_OVERLOAD if self.overloaded else 0)
+
     def _update_safety(self) -> None:
-        if self.overheated and self.field("shutdown") & p1.ERR_OVERHEATING:
+        if self._alarms() & self.field("shutdown"):
             self._latched = True
         if self._latched:
             self._set("torque_enable", 0)
@@ -163,10 +189,9 @@ class ControlTable:
         self._set("registered", int(self._pending is not None))
 
     def error_bits(self, base: int = 0) -> int:
-        """``base`` plus the condition bits (overheating, input voltage) of a status packet."""
-        bits = base
-        if self.overheated:
-            bits |= p1.ERR_OVERHEATING
+        """``base`` plus the condition bits (overheating, overload, input voltage) of a status
+        packet."""
+        bits = base | self._alarms()
         volts10 = self.model.voltage_v * 10.0
         if not self.field("min_voltage_limit") <= volts10 <= self.field("max_voltage_limit"):
             bits |= p1.ERR_INPUT_VOLTAGE
@@ -226,7 +251,7 @@ class ControlTable:
         if mode_on:
             self._set("torque_enable", 1)
         enable = mode_on or ("torque_enable" in names and self.field("torque_enable"))
-        if enable and self._latched and not self.overheated:
+        if enable and self._latched and not self._alarms():
             self._latched = False
         self._update_safety()
         if "goal_torque" in names and self.on_goal_torque is not None:
