@@ -10,13 +10,59 @@ process.
 
 Scheduling: one thread. Tick ``k`` at ``t0 + k * period`` applies the lines received since the
 previous tick (the controller's next control cycle), steps the model by ``period`` and sends the
-message. Between ticks it waits on the sockets. ``slots`` records, for every message sent while a
-real-time client was connected, ``(monotonic send time, program lines received in the slot
-before it)``: the benchmark's "one command per 8 ms slot" is counted from it. ``received`` keeps
-the newest accepted program lines with their arrival times and connections.
+message. Between ticks it waits on the sockets. ``slots`` records, for every tick while a
+real-time client was connected (also when a link fault drops, holds or silences its message),
+``(monotonic send time, program lines received in the slot before it)``: the benchmark's "one
+command per 8 ms slot" is counted from it. ``received`` keeps the newest accepted program lines
+with their arrival times and connections.
 
 Lines: a line (real-time or dashboard) longer than :data:`MAX_LINE` bytes is discarded whole,
 up to its newline, and counted in ``discarded_lines``; it is never executed, not even its tail.
+
+Fault injection (issue 7), the shared grammar of :mod:`taskforge.devices.faults`:
+``UR5Server(faults=[...], seed=...)``, :meth:`UR5Server.inject` while serving, ``--fault SPEC``
+(repeatable) on the command line. ``self.faults`` (a :class:`FaultInjector`) is armed when the
+first real-time connection is accepted; one-shot faults are polled every tick and every socket
+wake-up. Link faults act on the real-time messages only (not on the dashboard's replies); every
+program line received is still parsed, executed and recorded in ``received`` with its monotonic
+time, whatever the fault. What each fault does, and what the real driver
+(:class:`~taskforge.devices.ur.driver.UR5Driver`) does with it (tested in
+``tests/devices/ur/test_ur_server_faults.py``; ``device on tcp://127.0.0.1:<port>: `` starts
+every DeviceError text):
+
+* ``corrupt=RATE`` -- bits flipped in the sent messages. The stream has no checksum: the driver
+  drops a message whose content is implausible (NaN, an impossible mode) or inconsistent with
+  the stream (its ``StreamCheck``: actual against target, positions against speeds, whole
+  stream periods, the tool point against the flange; a mode or input change only once the next
+  message confirms it), counted in ``stats["implausible"]`` (``"inconsistent"`` the latter);
+  what passes differs from the truth by less than its ``ConsistencyBounds`` (a joint by about
+  a milliradian), and never in a safety or robot mode or a digital input. A flipped size field
+  cannot be framed: ``protocol_errors`` and a reconnection (stopj first); the cycle goes on.
+* ``drop=RATE`` -- whole messages lost. The driver counts them in ``stats["lost"]`` (from the
+  controller-time steps) and acts on the next message; the cycle goes on.
+* ``delay=LEN[/EVERY]`` -- messages held for the burst, then written together, in order
+  (``delayed_messages``). Within the driver's ``silence_s`` the cycle waits, counts
+  ``stats["late"]``, acts on the newest message and skips the stale ones (``skipped``); beyond
+  it: ``timeouts``, a reconnection, and if that fails ``stream lost (no message for S s); N
+  reconnection attempts failed (last: connected, but no real-time message within S s ...)``.
+* ``disconnect`` -- every real-time connection closed, the ports keep listening. The driver
+  reconnects (``disconnects``, ``reconnects``; stopj first on the new connection); with no
+  retries left: ``stream lost (ConnectionResetError: the controller closed the stream); N
+  reconnection attempts failed``.
+* ``silent`` -- nothing written on the real-time port any more, for good (also to new
+  connections). The driver: ``stream lost (no message for S s); N reconnection attempts failed
+  (last: connected, but no real-time message within S s ...)`` after about ``silence_s +
+  retries * (retry_delay_s + silence_s)``; every attempt, and a rescue, sends stopj first, and
+  the server still executes it.
+* ``protective_stop`` -- safety mode 3: the arm brakes, commands are ignored until "unlock
+  protective stop". The driver counts ``protective_stops`` and passes ``safety_mode`` 3 on (the
+  UR tasks end the episode on ``safety_mode`` above 2 and wait for it to come back); the
+  ``max_stops``-th within ``window_s`` is a DeviceError ``N protective stops within W s (policy
+  max_stops=N): the run ends``.
+* ``fault`` / ``emergency_stop`` -- safety mode 9 FAULT / 7 ROBOT_EMERGENCY_STOP: the arm brakes
+  and stays stopped. The driver raises ``safety mode 9 (fault): the arm stopped and the run
+  ends; clear the cause at the teach pendant`` (``7 (robot_emergency_stop)``) within two stream
+  periods (the change is confirmed by the next message); closing it sends stopj.
 
 Test hooks (fault injection), callable from any thread:
 
@@ -28,7 +74,7 @@ Test hooks (fault injection), callable from any thread:
 * :meth:`UR5Server.pause_stream`: send no real-time message for a while, keeping the
   connections (a controller that falls silent); the model runs on and lines are still executed;
 * :meth:`UR5Server.disconnect_clients`: close the connections, keep listening (a controller that
-  drops its clients).
+  drops its clients; the ``disconnect`` fault calls it).
 """
 
 from __future__ import annotations
@@ -48,7 +94,13 @@ from collections import deque
 from collections.abc import Iterator, Sequence
 from typing import IO
 
-from taskforge.devices.serving import serve_module, serve_until_stopped
+from taskforge.devices.faults import Fault, FaultInjector, add_fault_argument
+from taskforge.devices.serving import (
+    OneLineParser,
+    UsageError,
+    serve_module,
+    serve_until_stopped,
+)
 from taskforge.devices.ur import kinematics as kin
 from taskforge.devices.ur import protocol as urp
 from taskforge.devices.ur.device import LAYOUT_SIZES, Q_REF
@@ -73,6 +125,19 @@ FAULTS: dict[str, str] = {
 }
 _Q_ACTUAL_OFFSET = 252
 _BAD_SIZE = 1000
+
+#: Device faults of the ``--fault`` grammar (:mod:`taskforge.devices.faults`): the controller
+#: enters a safety mode through :meth:`UR5Model.inject_safety_mode` (the arm brakes, commands
+#: are ignored; the real-time message carries the mode from then on).
+DEVICE_FAULTS: dict[str, str] = {
+    "protective_stop": "safety mode 3 PROTECTIVE_STOP, as on a detected collision (the arm "
+                       "brakes; commands are ignored until 'unlock protective stop')",
+    "fault": "the fatal safety mode 9 FAULT (the arm brakes; commands are ignored until a "
+             "restart)",
+    "emergency_stop": "safety mode 7 ROBOT_EMERGENCY_STOP (the arm brakes; commands are "
+                      "ignored until the stop is released)",
+}
+_SAFETY_MODE_OF = {"protective_stop": 3, "fault": 9, "emergency_stop": 7}
 
 #: Dashboard commands that only get their acknowledgement (they change nothing in the model).
 _DASHBOARD_REPLIES = {
@@ -114,6 +179,8 @@ class UR5Server:
         missing_command_s: float = 0.1,
         log_path: str | os.PathLike | None = None,
         history: int = HISTORY,
+        faults: Sequence[Fault] = (),
+        seed: int = 0,
     ):
         if host not in LOOPBACK:
             raise ValueError(f"the simulator listens on loopback only (127.0.0.1 or ::1), not "
@@ -123,6 +190,9 @@ class UR5Server:
         if not 0.0005 <= period <= 1.0:
             raise ValueError(f"period must be in [0.0005, 1] s, got {period}")
         self.host, self.layout, self.period = host, layout, period
+        self.seed = seed
+        #: the ``--fault`` faults (armed at the first real-time connection; module docstring)
+        self.faults = FaultInjector(tuple(faults), DEVICE_FAULTS, seed=seed)
         self._ports = (port, dashboard_port)
         params = UR5ModelParams(unlock_delay_s=unlock_delay_s, missing_command_s=missing_command_s)
         self.model = UR5Model(params, tuple(q0))
@@ -147,6 +217,7 @@ class UR5Server:
         self._pending: list[urp.Script] = []
         self._faults: deque[str] = deque()
         self._paused_until = -math.inf
+        self._held: list[bytes] = []  # real-time messages held by a delay burst
         self._clients: dict[int, _Client] = {}
         self._sel: selectors.BaseSelector | None = None
         self._listeners: list[socket.socket] = []
@@ -223,9 +294,13 @@ class UR5Server:
                 "discarded_lines": self.discarded_lines, "late_ticks": self.late_ticks,
                 "dropped_clients": self.dropped_clients, "connections": dict(self.connections),
                 "slot_counts": counts, "protective_stops": m.protective_stops,
-                "safety_mode": m.safety_mode}
+                "safety_mode": m.safety_mode, "faults": self.faults.stats()}
 
     # -- test hooks (fault injection) -----------------------------------------------------------
+    def inject(self, fault: Fault) -> None:
+        """Add a fault of the ``--fault`` grammar while serving; its ``at_s`` counts from now."""
+        self.faults.add(fault)
+
     def inject_fault(self, kind: str, count: int = 1) -> None:
         """Put fault ``kind`` (a key of :data:`FAULTS`) into the next ``count`` real-time
         messages sent while a client is connected (queued after faults already pending)."""
@@ -283,9 +358,12 @@ class UR5Server:
             for key, _ in sel.select(left):
                 with self.lock:
                     self._on_ready(key)
+            with self.lock:
+                self._one_shots(monotonic())
 
     def _tick(self) -> None:
         m = self.model
+        self._one_shots(monotonic())  # a device fault due now is in this tick's message
         scripts, self._pending = self._pending, []
         for s in scripts:
             try:
@@ -300,10 +378,44 @@ class UR5Server:
         if rt_clients and self._faults:
             msg = _corrupt(msg, self._faults.popleft())
         if rt_clients:
-            self.slots.append((monotonic(), len(scripts)))
-        for c in rt_clients:
-            self._send(c, msg)
+            now = monotonic()
+            self.slots.append((now, len(scripts)))
+            self._stream(rt_clients, msg, now)
+        else:
+            self._held = []  # held for connections that are gone
         self.messages += 1
+
+    def _stream(self, clients: list[_Client], msg: bytes, now: float) -> None:
+        """Write one real-time message to ``clients`` through the link faults (silence, drop,
+        corruption, delay bursts: module docstring)."""
+        faults = self.faults
+        if faults.silent or faults.drops(now):
+            return
+        msg = faults.garble(msg, now)
+        if faults.hold_until(now) is not None:
+            self._held.append(msg)
+            return
+        if self._held:  # the burst is over: the held messages go out late, together, in order
+            faults.count_delayed(len(self._held))
+            msg = b"".join(self._held) + msg
+            self._held = []
+        for c in clients:
+            self._send(c, msg)
+
+    def _one_shots(self, now: float) -> None:
+        """Apply the one-shot faults that became due (disconnect, silent, device faults)."""
+        for kind in self.faults.due(now):
+            self._note(f"fault {kind}")
+            if kind == "disconnect":
+                self._held = []
+                self.disconnect_clients()
+            elif kind == "silent":  # for good: drop what is queued, write nothing any more
+                self._held = []
+                for c in self._clients.values():
+                    if not c.dashboard:
+                        c.outbuf.clear()
+            else:
+                self.model.inject_safety_mode(_SAFETY_MODE_OF[kind], f"injected fault {kind}")
 
     def _state(self) -> urp.RTState:
         m = self.model
@@ -324,6 +436,8 @@ class UR5Server:
                 sock.setblocking(False)
                 sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
                 kind = "dashboard" if what[1] else "realtime"
+                if not what[1]:
+                    self.faults.arm(monotonic())  # the fault clock starts at the first one
                 self.connections[kind] += 1
                 c = _Client(sock, dashboard=what[1], number=self.connections[kind])
                 self._clients[sock.fileno()] = c
@@ -448,17 +562,8 @@ def _corrupt(msg: bytes, kind: str) -> bytes:
 
 
 # -- CLI ------------------------------------------------------------------------------------
-class _UsageError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one readable line instead of usage + error
-        raise _UsageError(message)
-
-
 def _parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog=PROG, description=(
+    ap = OneLineParser(prog=PROG, description=(
         "A simulated UR5 (CB3) controller on 127.0.0.1: streams real-time messages (port "
         "30003's format) and executes speedj/servoj/movej/stopj; serves the dashboard port. "
         "Prints 'tcp://127.0.0.1:<port> dashboard=<port>' once listening."))
@@ -481,6 +586,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--duration", type=float, default=None, help="stop after this many s")
     ap.add_argument("--exit-with-parent", action="store_true",
                     help="stop when the process that started this one exits")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the random faults")
+    add_fault_argument(ap, DEVICE_FAULTS)
     return ap
 
 
@@ -499,17 +606,17 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = _parser().parse_args(argv)
         if args.stats and not os.path.isdir(os.path.dirname(os.path.abspath(args.stats))):
-            raise _UsageError(f"--stats: no directory for {args.stats}")
+            raise UsageError(f"--stats: no directory for {args.stats}")
         server = UR5Server(
             host=args.host, port=args.port, dashboard_port=args.dashboard_port,
             layout=args.layout, period=args.period, q0=_q0(args.q0),
             unlock_delay_s=args.unlock_delay, missing_command_s=args.missing_command,
-            log_path=args.log,
+            log_path=args.log, faults=args.fault, seed=args.seed,
         )  # fmt: skip
         ports = server.start()
     except SystemExit as exc:  # --help
         return int(exc.code or 0)
-    except (_UsageError, ValueError) as exc:
+    except (UsageError, ValueError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:
