@@ -11,9 +11,14 @@ module moves them and keeps score.
 
 Failures: a corrupt frame (checksum, n or packet ids, a value out of its packet's range) is
 dropped by the :class:`~taskforge.devices.create2.protocol.StreamReader`, counted, and the reader
-resynchronises on the next 19; the cycle waits for the next valid frame. No valid frame for
-``silence_s``, or any error of the port itself (the adapter unplugged, the pty hung up), raises
-:class:`DeviceError` naming the port. The OI checksum is a mod-256 sum: two bit flips in the
+resynchronises on the next 19; the cycle waits for the next valid frame. Stream slots that
+brought no valid frame (lost or refused) are estimated from arrival times in ``missed_frames``.
+A stall (no byte for half of ``silence_s``) re-requests the stream once, after Drive Direct
+(0, 0) (a robot that stopped streaming on its own resumes; counted in ``retries``). No byte for
+``silence_s`` (the re-request in vain), no valid frame for ``bad_stream_s``, or any error of the
+port itself (the adapter unplugged, the pty hung up), raises :class:`DeviceError` naming the
+port. What each injected fault of the protocol server leads to:
+:mod:`taskforge.devices.create2.server`. The OI checksum is a mod-256 sum: two bit flips in the
 same bit position of two bytes can cancel (at 1 % flipped bits per byte, about 0.1 % of the
 66-byte frames), and such a frame is accepted when its values stay in range; nothing on the
 wire can detect it.
@@ -53,6 +58,7 @@ STAT_KEYS = (
     "commands",
     "wake_unsupported",
     "implausible_odometry",
+    "retries",
 )
 #: Counters of the stream reader mirrored into :attr:`Create2Driver.stats`.
 _READER_KEYS = ("checksum_errors", "bad_frames", "implausible", "discarded_bytes", "resyncs")
@@ -68,6 +74,10 @@ _QUIET_MAX_S = 1.0
 _MODE_WAIT_S = 0.02
 #: Banner text kept (the end of it) for diagnostics.
 _BANNER_KEEP = 2048
+#: A stall of the stream (no byte) this fraction of ``silence_s`` long re-requests the stream
+#: once (Drive Direct (0, 0), then Stream): a robot that stopped streaming on its own resumes
+#: before ``silence_s``, when the DeviceError would come.
+_RESTREAM_AT = 0.5
 #: Each exchange waits at least this long for a frame, even when the silence deadline counted
 #: from the previous frame has passed (a caller that paused must still read what is buffered).
 _MIN_WAIT_S = 2 * oi.STREAM_PERIOD_S
@@ -90,7 +100,8 @@ class Create2Driver(Driver):
     ``discarded_bytes`` and ``resyncs``; ``timeouts`` (silences, at most one: it ends the
     driver), ``mode_changes`` and ``passive_transitions`` (Safe -> Passive: docking, a wheel
     drop, a cliff, a Seek Dock), ``commands`` (OI commands written by exchange) and
-    ``wake_unsupported`` (the port cannot drive RTS, e.g. a pty: no BRC pulse).
+    ``wake_unsupported`` (the port cannot drive RTS, e.g. a pty: no BRC pulse) and
+    ``retries`` (stream re-requests after a stall, at most one per stall).
 
     ``last_frame`` is the newest valid :class:`~taskforge.devices.create2.protocol.Frame`,
     ``oi_mode`` its mode, ``banner`` the end of the text the robot printed after Reset.
@@ -135,6 +146,10 @@ class Create2Driver(Driver):
                                       else (STREAM_IDS, ()))
         self.stats: dict[str, int] = dict.fromkeys(STAT_KEYS, 0)
         self.rx_time = 0.0
+        #: stream slots (15 ms) that brought no valid frame, estimated from arrival times: lost
+        #: frames (a dropped message) and refused ones alike. Not in ``stats``: the shared
+        #: memory layout (``runtime.shm.DRIVER_STAT_KEYS``) has no key for it yet.
+        self.missed_frames = 0
         self.last_frame: oi.Frame | None = None
         self.oi_mode: int | None = None
         self.banner = ""
@@ -144,6 +159,7 @@ class Create2Driver(Driver):
         self._planner = Planner()
         self._last_valid = 0.0  # monotonic time of the newest valid frame
         self._last_byte = 0.0  # monotonic time of the newest byte
+        self._restreamed: float | None = None  # when this stall's re-request went out
 
     def __getstate__(self) -> dict[str, Any]:
         # A copy never shares the open port: it must open() its own.
@@ -202,6 +218,7 @@ class Create2Driver(Driver):
         ser.reset_input_buffer()
         self._reader.reset()
         self._planner.forget()
+        self._restreamed = None
         ser.write(oi.stream(self.streamed))
         self._last_byte = time.monotonic()
         deadline = self._last_byte + self.start_timeout_s
@@ -272,6 +289,23 @@ class Create2Driver(Driver):
             with contextlib.suppress(*_PORT_ERRORS):
                 ser.close()
 
+    #: set by the device loop (:class:`~taskforge.runtime.device_loop.CommandGate`): every
+    #: write goes out through it, and once it is closed, those of ``exchange`` are Drive (0, 0)
+    gate: Any = None
+
+    def send_safe_now(self) -> bool:
+        """Drive Direct (0, 0) at once from another thread (the device loop's parent watcher,
+        holding the gate's lock) while ``exchange`` may be reading in the loop's thread: the
+        serial link is full duplex. Never raises; True if written."""
+        ser = self._serial
+        if ser is None:
+            return False
+        try:
+            ser.write(oi.drive_direct(0, 0))
+        except Exception:
+            return False
+        return True
+
     def send_safe(self) -> None:
         """Drive Direct (0, 0) on the open port, if there is one; never raises."""
         if self._serial is not None:
@@ -285,17 +319,14 @@ class Create2Driver(Driver):
         try:
             now = time.monotonic()
             deadline = max(self._last_valid + self.bad_stream_s, now + _MIN_WAIT_S)
-            frames = self._read_frames(ser, deadline)
+            frames = self._read_frames(ser, deadline, restream=True)
             if not frames:
                 self.stats["timeouts"] += 1
-                now = time.monotonic()
-                since = now - self._last_valid
-                why = (f"the stream stopped: no byte for {now - self._last_byte:.3f} s "
-                       f"(silence_s {self.silence_s:g})" if now - self._last_byte
-                       >= self.silence_s else f"the stream went bad: no valid frame for "
-                       f"{since:.3f} s (bad_stream_s {self.bad_stream_s:g})")
-                raise DeviceError(self.port, why + self._last_error())
-            self.rx_time = self._last_valid = time.monotonic()
+                raise DeviceError(self.port, self._no_frame_reason() + self._last_error())
+            now = time.monotonic()
+            self.missed_frames += _missed(now - self._last_valid, len(frames))
+            self.rx_time = self._last_valid = now
+            self._restreamed = None
             self.stats["skipped"] += len(frames) - 1
             frame = self._note_frames(frames)
             actions = self._planner.plan(_finite(command), frame.values["oi_mode"])
@@ -313,11 +344,13 @@ class Create2Driver(Driver):
         return fields_from_values(frame.values)
 
     def _read_frames(self, ser: serial.Serial, deadline: float,
-                     silence: float | None = None) -> list[oi.Frame]:
+                     silence: float | None = None, restream: bool = False) -> list[oi.Frame]:
         """Read until at least one valid frame, then take what else is already buffered;
-        ``[]`` if ``deadline`` passes first."""
+        ``[]`` if ``deadline`` passes first. With ``restream``, a stall of the stream re-requests
+        it once (:meth:`_restream`)."""
         reader = self._reader
         frames: list[oi.Frame] = []
+        silence = silence or self.silence_s
         try:
             while True:
                 waiting = ser.in_waiting
@@ -330,10 +363,36 @@ class Create2Driver(Driver):
                     frames += self._plausible(reader.feed(data))
                     if not frames and now >= deadline:
                         return frames  # bytes, but none of them a valid frame
-                elif frames or now >= min(deadline, self._last_byte + (silence or self.silence_s)):
+                elif frames or now >= min(deadline, self._last_byte + silence):
                     return frames
+                elif (restream and self._restreamed is None
+                      and now - self._last_byte >= _RESTREAM_AT * silence):
+                    self._restream(now)
         finally:
             self._mirror_reader()
+
+    def _restream(self, now: float) -> None:
+        """The stream stalled (no byte for half of ``silence_s``): stop the wheels, since no
+        command goes out without a frame, and ask for the stream again, once per stall (a robot
+        that stopped streaming on its own, the ``stream_stop`` fault, resumes; counted in
+        ``retries``)."""
+        self._restreamed = now
+        self._write(oi.drive_direct(0, 0) + oi.stream(self.streamed))  # through the gate
+        self.stats["retries"] += 1
+        self.stats["commands"] += 2
+
+    def _no_frame_reason(self) -> str:
+        """Why an exchange found no valid frame: a stopped stream or a bad one."""
+        now = time.monotonic()
+        quiet = now - self._last_byte
+        if quiet < self.silence_s:
+            return (f"the stream went bad: no valid frame for {now - self._last_valid:.3f} s "
+                    f"(bad_stream_s {self.bad_stream_s:g})")
+        why = f"the stream stopped: no byte for {quiet:.3f} s (silence_s {self.silence_s:g})"
+        if self._restreamed is not None:
+            why += (f"; the stream was re-requested {self._restreamed - self._last_byte:.3f} s "
+                    f"into the stall, in vain (the robot is silent, off or unpowered)")
+        return why
 
     def _plausible(self, frames: list[oi.Frame]) -> list[oi.Frame]:
         """Drop (and count) frames whose odometry no Create 2 can do in one 15 ms period: the
@@ -370,7 +429,11 @@ class Create2Driver(Driver):
 
     # -- helpers ------------------------------------------------------------------------------
     def _write(self, data: bytes) -> None:
-        self._require_open().write(data)
+        ser = self._require_open()
+        if self.gate is None:
+            ser.write(data)
+        else:
+            self.gate.write(ser.write, data, oi.drive_direct(0, 0))
 
     def _require_open(self) -> serial.Serial:
         if self._serial is None:
@@ -389,6 +452,12 @@ class Create2Driver(Driver):
         if ser is not None:
             with contextlib.suppress(Exception):
                 ser.close()
+
+
+def _missed(gap_s: float, frames: int) -> int:
+    """Stream slots in ``gap_s`` (since the previous valid frame) beyond the ``frames`` valid
+    frames that came: half a period of arrival jitter either way is not a miss."""
+    return max(0, round(gap_s / oi.STREAM_PERIOD_S) - frames)
 
 
 def _finite(command: Command) -> Command:

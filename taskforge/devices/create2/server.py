@@ -24,14 +24,67 @@ Packets the arena does not model (wall, virtual wall, overcurrents, song state, 
 currents, ...) read 0; ``stream_packets`` (38) is the streamed list's length and
 ``requested_velocity`` (39) the mean of the requested wheel speeds.
 
-Faults and test hooks (callable from any thread; :attr:`Create2Server.lock` guards the arena,
-``with server.lock: server.arena...`` to read or change it):
+Fault injection, the shared grammar (:mod:`taskforge.devices.faults`): ``faults=[Fault...]`` or
+``--fault SPEC`` (repeatable), plus :meth:`Create2Server.inject` while serving; the injector
+(``server.faults``) is armed by the first command byte received, records every onset in
+``server.faults.events`` and its counters go to ``stats()["faults"]`` (and ``--stats``). The
+link faults act on what the driver reads, the streamed frames and the replies to Sensors and
+Query List, never on the Reset banner: ``corrupt`` (a flipped bit per byte at RATE), ``drop``
+(a whole message lost at RATE), ``delay`` (messages held during a burst, then written together,
+in order; commands are still executed meanwhile), ``disconnect`` (the pty master is closed, as
+a pulled USB cable: reads on the slave fail with EIO; the thread ends, for good), ``silent``
+(nothing is written any more; commands are still parsed, executed and recorded). Device faults
+(:data:`DEVICE_FAULTS`): ``wheel_drop`` (:meth:`Create2Server.inject_wheel_drop`) and
+``stream_stop`` (no frame until a Stream or Resume Stream command; the OI mode and the wheels
+are left as they were, the worst case for the host).
 
-* ``corrupt_rate``: probability per streamed byte of one flipped bit (``corrupted_bytes``);
-  ``drop_rate``: of a lost byte (``dropped_bytes``). Replies and the banner are never garbled.
+What the real driver (:class:`~taskforge.devices.create2.driver.Create2Driver`, default bounds
+``silence_s`` 0.1 s, ``bad_stream_s`` 1 s) and the env do with each fault (checked by
+``tests/devices/create2/test_create2_server_faults.py``):
+
+==============  ==========================================================================
+fault           what the driver / env does, and the error text
+==============  ==========================================================================
+corrupt         the frame is refused (checksum, n / ids, a value out of range, copies that
+                differ, odometry out of bounds), counted in ``stats`` (``checksum_errors``,
+                ``bad_frames``, ``implausible``, ``implausible_odometry``, ``resyncs``) and
+                its slot in ``missed_frames``; the cycle waits for the next valid frame. No
+                valid frame for ``bad_stream_s``: DeviceError "<port>: the stream went bad:
+                no valid frame for ... s (bad_stream_s ...); last stream error: ...".
+drop            a lost frame is a stream slot without a frame: ``missed_frames`` (estimated
+                from arrival times), the cycle goes on with the next frame.
+delay           a burst shorter than ``silence_s / 2``: late frames, read together, the
+                newest used (``skipped``). Longer: the stall re-requests the stream once
+                (Drive Direct (0, 0), then Stream; ``retries``); at ``silence_s`` DeviceError
+                "<port>: the stream stopped: no byte for ... s (silence_s ...); the stream was
+                re-requested ... s into the stall, in vain (...)". The wheels are stopped.
+disconnect      the next read fails: DeviceError "<port>: serial port failed: ... (device
+                disconnected ...)" within a read (ms); the port is closed; ``send_safe`` and
+                ``close`` do nothing, ``open``/``rescue`` raise "cannot open serial port". A
+                real robot in Safe mode keeps its last wheel speeds: nothing on the host can
+                reach it (the OI has no command watchdog).
+silent          as a long delay: one re-request at ``silence_s / 2`` (its Drive Direct (0, 0)
+                still reaches the robot, which hears), then DeviceError "... the stream
+                stopped ... in vain (the robot is silent, off or unpowered)" at ``silence_s``;
+                ``send_safe`` still lands.
+wheel_drop      in Safe mode the OI goes Passive and stops the motors; the frames show both
+                wheel drops and the driver counts a ``passive_transitions``; the env's safety
+                filter turns every command into the stop command and the tasks' ``wheel_drop``
+                termination ends the episode (reason "wheel drop"). No DeviceError.
+stream_stop     the stall re-requests the stream once at ``silence_s / 2`` (``retries``, with
+                Drive Direct (0, 0)); the robot resumes and the run goes on. A robot that does
+                not resume (it went Off): the DeviceError of ``silent``.
+==============  ==========================================================================
+
+The older options and hooks stay (callable from any thread; :attr:`Create2Server.lock` guards
+the arena, ``with server.lock: server.arena...`` to read or change it):
+
+* ``corrupt_rate``: probability per streamed byte of one flipped bit (``corrupted_bytes``; the
+  frames only, replies never: narrower than ``corrupt``); ``drop_rate``: of a lost *byte*
+  (``dropped_bytes``; ``drop`` loses whole messages). Both act from the start, armed or not.
 * :meth:`Create2Server.pause_stream`: send no frame for a while (the robot streams on, the bytes
-  are lost: odometry is still cleared); :meth:`Create2Server.silence`: send nothing any more
-  (a broken TX line: commands are still executed and logged).
+  are lost: odometry is still cleared); :meth:`Create2Server.silence`: an alias of the
+  ``silent`` fault, at once.
 * :meth:`Create2Server.inject_wheel_drop`: the robot is lifted (in Safe mode: -> Passive).
 
 Records: ``commands`` lists ``(monotonic_t, Command)`` of every command received (``--log``
@@ -62,6 +115,7 @@ import numpy as np
 from taskforge.devices.create2 import protocol as oi
 from taskforge.devices.create2.arena import ArenaParams, Create2Arena
 from taskforge.devices.create2.sim import PROTOCOL_NAMES
+from taskforge.devices.faults import Fault, FaultInjector, add_fault_argument
 from taskforge.devices.serving import OneLineParser as _Parser
 from taskforge.devices.serving import PtyServer, serve_module, serve_until_stopped
 from taskforge.devices.serving import UsageError as _UsageError
@@ -88,6 +142,13 @@ _OFF_COMMANDS = frozenset({oi.START, oi.RESET, oi.STOP})
 #: Every packet name the codec knows, at 0: the arena's values are laid over it.
 _ZERO_VALUES = {spec.name: 0 for spec in oi.PACKETS.values()}
 _ODOMETRY_IDS = frozenset({19, 20})
+#: Device faults of the Create 2 (``--fault NAME@T``), on top of the shared link faults.
+DEVICE_FAULTS: dict[str, str] = {
+    "wheel_drop": "the robot is lifted: both wheel drops set, Safe -> Passive, motors stop "
+                  "(wheel_drop@T)",
+    "stream_stop": "the robot stops streaming on its own (as when it goes Off) but still reads "
+                   "its line; a Stream or Resume Stream restarts it (stream_stop@T)",
+}
 
 
 def _clears_odometry(ids: Sequence[int]) -> bool:
@@ -115,6 +176,7 @@ class Create2Server(PtyServer):
         log_path: str | os.PathLike | None = None,
         record_frames: bool = False,
         banner: bytes = BANNER,
+        faults: Sequence[Fault] = (),
     ):
         for name, rate in (("corrupt_rate", corrupt_rate), ("drop_rate", drop_rate)):
             if not (isinstance(rate, (int, float)) and 0.0 <= rate <= 1.0):
@@ -137,6 +199,10 @@ class Create2Server(PtyServer):
         self.arena = Create2Arena(params, rng, x=float(x_m), y=float(y_m),
                                   heading=math.radians(heading_deg))
         self.seed = int(seed)
+        #: the ``--fault`` faults (armed by the first command byte received)
+        self.faults = FaultInjector(faults, DEVICE_FAULTS, seed=self.seed)
+        #: whether a ``disconnect`` fault closed the pty master (for good)
+        self.disconnected = False
         self.corrupt_rate, self.drop_rate = float(corrupt_rate), float(drop_rate)
         self.boot_s = float(boot_s)
         self.baud = baud
@@ -164,7 +230,9 @@ class Create2Server(PtyServer):
         self._drives_since_frame = 0
         self._boot_until = -math.inf
         self._paused_until = -math.inf
-        self._silent = False
+        self._stream_stopped = False  # the stream_stop fault: until Stream / Resume Stream
+        self._held: list[bytes] = []  # messages held by a delay burst, in order
+        self._held_until = -math.inf
         self._reader = oi.CommandReader()
         self._rng = random.Random(f"create2-wire-{self.seed}")
         self._log: IO[str] | None = None
@@ -197,6 +265,8 @@ class Create2Server(PtyServer):
                 "stream_paused": self.stream_paused,
                 "pose": [a.x, a.y, a.heading],
                 "error": None if self.error is None else repr(self.error),
+                "disconnected": self.disconnected, "stream_stopped": self._stream_stopped,
+                "faults": self.faults.stats(),
             }  # fmt: skip
 
     # -- test hooks ---------------------------------------------------------------------------
@@ -208,9 +278,16 @@ class Create2Server(PtyServer):
 
     def silence(self) -> None:
         """Send nothing any more, ever (frames, replies, banner): a broken TX line. Commands
-        are still received, executed and logged."""
+        are still received, executed and logged. An alias of ``inject(Fault("silent"))``,
+        in effect at once."""
         with self.lock:
-            self._silent = True
+            self.inject(Fault("silent"))
+            self._apply_due(monotonic())
+
+    def inject(self, fault: Fault) -> None:
+        """Add ``fault`` while serving; its ``at_s`` counts from this call (see
+        :meth:`FaultInjector.add`). A one-shot fault takes effect at the next tick."""
+        self.faults.add(fault)
 
     def inject_wheel_drop(self, left: bool = True, right: bool = True) -> None:
         """Lift the robot (``False, False`` puts it down again); in Safe mode the next tick
@@ -242,6 +319,8 @@ class Create2Server(PtyServer):
             sleep_until(deadline, SPIN_S)
             with self.lock:
                 self._tick(monotonic())
+            if self.disconnected:
+                return
 
     def _poll_until(self, until: float) -> bool:
         """Execute commands as they arrive until ``until``; False once stopped."""
@@ -265,17 +344,25 @@ class Create2Server(PtyServer):
             except OSError:  # EIO without a slave: never spin on it
                 time.sleep(min(left, 0.005))
                 continue
-            if data:
-                now = monotonic()
-                with self.lock:
+            now = monotonic()
+            with self.lock:
+                if data:
+                    self.faults.arm(now)  # the first contact of a client
                     for command in self._reader.feed(data):
                         self._on_command(command, now)
+                self._apply_due(now)
+            if self.disconnected:
+                return False
 
     def _tick(self, now: float) -> None:
         self.ticks += 1
+        self._apply_due(now)
+        if self.disconnected:
+            return
+        self._flush_held(now)
         self.arena.step(self.period)
         ids = self.stream_ids
-        if ids is None or self.stream_paused:
+        if ids is None or self.stream_paused or self._stream_stopped:
             return
         frame = oi.encode_frame(ids, self._values(clear=True))
         self.frames += 1
@@ -283,10 +370,9 @@ class Create2Server(PtyServer):
         self._drives_since_frame = 0
         if now < self._paused_until:
             return
-        sent = self._garble(frame)
-        if self.sent_frames is not None:
+        sent = self._emit(self._garble(frame), now)
+        if sent is not None and self.sent_frames is not None:
             self.sent_frames.append((frame, sent))
-        self._send(sent)
 
     # -- commands -----------------------------------------------------------------------------
     def _on_command(self, cmd: oi.Command, now: float) -> None:
@@ -332,11 +418,11 @@ class Create2Server(PtyServer):
             if args[0] == 0:
                 self.stream_paused = True
             elif args[0] == 1 and self.stream_ids is not None:
-                self.stream_paused = False
+                self.stream_paused = self._stream_stopped = False
 
     def _end_stream(self) -> None:
         self.stream_ids = None
-        self.stream_paused = False
+        self.stream_paused = self._stream_stopped = False
 
     def _known(self, ids: Sequence[int], what: str) -> bool:
         unknown = [pid for pid in ids if pid not in oi.KNOWN_IDS]
@@ -350,7 +436,7 @@ class Create2Server(PtyServer):
             return
         reply = oi.encode_query(ids, self._values(clear=_clears_odometry(ids)))
         self.replies += 1
-        self._send(reply)
+        self._emit(reply, monotonic())
 
     def _stream(self, ids: tuple[int, ...]) -> None:
         if not ids:  # n = 0: nothing to stream
@@ -365,7 +451,7 @@ class Create2Server(PtyServer):
                        f"fit in one {self.period * 1000:g} ms slot at {self.baud} baud")
             return
         self.stream_ids = tuple(ids)
-        self.stream_paused = False
+        self.stream_paused = self._stream_stopped = False
 
     def _values(self, *, clear: bool) -> dict[str, int]:
         """Every packet's value under the codec's names (arena values over zeros)."""
@@ -378,6 +464,59 @@ class Create2Server(PtyServer):
         values["requested_velocity"] = int((right + left) / 2)
         values["stream_packets"] = min(108, len(self.stream_ids or ()))
         return values
+
+    # -- faults -------------------------------------------------------------------------------
+    def _apply_due(self, now: float) -> None:
+        """Start the one-shot faults that are due (called with the lock, every tick and every
+        wake-up of the command wait)."""
+        for kind in self.faults.due(now):
+            if kind == "disconnect":
+                self._disconnect()
+            elif kind == "wheel_drop":
+                self.inject_wheel_drop()
+            elif kind == "stream_stop":
+                self._stream_stopped = True
+            self._note(f"fault {kind} started")  # "silent": FaultInjector.silent, in _send
+
+    def _disconnect(self) -> None:
+        """Close the pty master, as a pulled USB cable: reads on the slave fail with EIO. The
+        slave end stays open here until :meth:`stop`, so its number is not reused meanwhile."""
+        if self.disconnected or not self._fds:
+            return
+        self.disconnected = True
+        master, self._fds[0] = self._fds[0], -1  # stop() must not close a reused number
+        self._held.clear()
+        with contextlib.suppress(OSError):
+            os.close(master)
+
+    def _emit(self, data: bytes, now: float) -> bytes | None:
+        """Send one message the driver reads (a frame, a reply) through the link faults:
+        drop, corrupt, then hold during a delay burst. Returns the bytes sent or held, None if
+        the message was lost (or the robot is silent)."""
+        if self.faults.silent or self.disconnected:
+            return None
+        if self.faults.drops(now):
+            return None
+        data = self.faults.garble(data, now)
+        until = self.faults.hold_until(now)
+        if until is not None or self._held:
+            self._held.append(data)
+            self._held_until = max(self._held_until, until if until is not None else now)
+            self._flush_held(now)
+        else:
+            self._send(data)
+        return data
+
+    def _flush_held(self, now: float) -> None:
+        """Write the messages a delay burst held, together and in order, once it is over."""
+        if self.faults.silent:  # silent for good: what was held is never sent
+            self._held.clear()
+            return
+        if not self._held or now < self._held_until or self.faults.hold_until(now) is not None:
+            return
+        held, self._held = self._held, []
+        self.faults.count_delayed(len(held))
+        self._send(b"".join(held))
 
     # -- the wire -----------------------------------------------------------------------------
     def _garble(self, data: bytes) -> bytes:
@@ -397,7 +536,7 @@ class Create2Server(PtyServer):
     def _send(self, data: bytes) -> None:
         """Write without waiting: bytes nobody reads are lost once the pty is full (as on a
         wire, the robot does not wait for its host)."""
-        if self._silent or not data or not self._fds:
+        if self.faults.silent or self.disconnected or not data or not self._fds:
             return
         try:
             sent = os.write(self._fds[0], data)
@@ -438,6 +577,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, help="stop after S seconds")
     p.add_argument("--exit-with-parent", action="store_true",
                    help="stop when the process that started this one exits")
+    add_fault_argument(p, DEVICE_FAULTS)
     return p
 
 
@@ -485,7 +625,7 @@ def main(argv: list[str] | None = None) -> int:
                 seed=args.seed, x_m=args.x, y_m=args.y, heading_deg=args.heading_deg,
                 dead_sensors=_dead_sensors(args.dead_sensors), corrupt_rate=args.corrupt_rate,
                 drop_rate=args.drop_rate, boot_s=args.boot_s, baud=args.baud,
-                log_path=args.log,
+                log_path=args.log, faults=args.fault,
             )  # fmt: skip
         except ValueError as exc:
             raise _UsageError(_flagged(str(exc))) from None
