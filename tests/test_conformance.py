@@ -248,12 +248,16 @@ def test_ur5_filter_normalizes_unused_fields():
 
 
 def test_create2_filter_clamps_seek_dock_speeds():
+    from taskforge.devices.create2.device import SEEK_DOCK_WHEEL_MM_S
     from taskforge.testing import make_device
 
+    config = {**TestCreate2.config, "limits": {"speed_mm_s": 250}}
+    out = make_device("create2", config).filter((1.0, -821.0, 38.0), None)
+    assert out == (1.0, 0.0, 0.0)  # Seek Dock, its unused wheel fields zeroed
+    # under a limit below the routine's own wheel speed, Seek Dock is refused: stop instead
     device = make_device("create2", TestCreate2.config)
-    out = device.filter((1.0, -821.0, 38.0), None)
-    assert out[0] == 1.0
-    assert abs(out[1]) <= 150 and abs(out[2]) <= 150
+    assert device.params.limits.speed_mm_s < SEEK_DOCK_WHEEL_MM_S
+    assert device.filter((1.0, -821.0, 38.0), None) == device.safe_command()
 
 
 # -- the kit catches what it should --------------------------------------------------------------

@@ -149,6 +149,10 @@ class SeekDock(ResetStep):
                                       f"{path}.device")
         _, self._mode = ctx.field(params.device, params.mode_field, f"{path}.mode_field",
                                   f"{path}.device")
+        refusal = getattr(dev, "seek_dock_refusal", lambda: None)()
+        if refusal is not None:
+            raise ConfigError(f"{path}.device", f"a robot allowed to seek its dock: {refusal}",
+                              params.device)
         self._seek = tuple(dev.seek_dock_command())
         self._halt = tuple(dev.drive_command(0.0, 0.0, from_safe=True))
         self._safe, self._rw = tuple(dev.safe_command()), dev.rw_cycle

@@ -34,7 +34,7 @@ MOVER = {
 DOCKER = {
     "name": "Mini-Docker",
     "timing": {"action_cycle": 0.045, "episode": 30.0, "reward_reference_cycle": 1.0},
-    "devices": {"create2": {"type": "create2"}},
+    "devices": {"create2": {"type": "create2", "limits": {"speed_mm_s": 250}}},  # Seek Dock: 168
     "actions": MOVER["actions"],
     "observations": [{"type": "normalized_field", "device": "create2", "field": "charging",
                       "low": 0, "high": 1}, {"type": "previous_action"}],

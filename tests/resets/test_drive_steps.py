@@ -269,3 +269,10 @@ def test_create_docker_resets_in_the_env():
         assert env.task.reset[3].step.last_speeds is None  # the docked branch did not run
     finally:
         env.close()
+
+
+def test_seek_dock_under_a_limit_below_the_routines_speed_is_a_config_error():
+    with pytest.raises(ConfigError) as err:
+        compose_task(config([seek()], speed_limit=150))
+    assert err.value.path == "task.reset[0].device"
+    assert "Seek Dock routine turns its wheels at up to 168" in str(err.value)

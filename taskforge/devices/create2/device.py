@@ -39,6 +39,12 @@ from taskforge.errors import ConfigError
 from taskforge.params import param
 from taskforge.registry import register
 
+#: The fastest the robot's own Seek Dock routine turns a wheel (mm/s): the simulated arena's
+#: scan-and-turn speed (``ArenaParams.seek_spin_mm_s``). The OI specification does not give the
+#: real robot's; measure it on yours before relying on a limit close to it. The safety filter
+#: refuses Seek Dock (stop instead) under a ``limits.speed_mm_s`` below this.
+SEEK_DOCK_WHEEL_MM_S = 168.0
+
 SERIAL_PREFIX = "serial://"
 DRIVE, SEEK_DOCK, DRIVE_SAFE = 0.0, 1.0, 2.0
 #: The packets streamed: what the Create tasks observe and the driver checks (68 bytes a frame;
@@ -153,6 +159,8 @@ class Create2(Device):
 
     Params = Create2Params
     schedule = "streamed"
+    #: the driver's counter beyond the standard ones (stream slots without a valid frame)
+    stat_keys = ("missed_frames",)
     packet_fields = PACKET_FIELDS
     command_fields = (
         _f("mode", "enum", 0, 2, "0 drive, 1 seek dock, 2 drive from Safe mode"),
@@ -163,6 +171,7 @@ class Create2(Device):
     def __init__(self, params: Create2Params, *, name: str):
         super().__init__(params, name=name)
         self._vmax = float(params.limits.speed_mm_s)
+        self._seek_ok = self._vmax >= SEEK_DOCK_WHEEL_MM_S
         self._drop = (self.field_index("wheel_drop_right"), self.field_index("wheel_drop_left"))
 
     def validate(self, path: str) -> None:
@@ -201,6 +210,14 @@ class Create2(Device):
     def seek_dock_command(self) -> Command:
         return (SEEK_DOCK, 0.0, 0.0)
 
+    def seek_dock_refusal(self) -> str | None:
+        """Why the safety filter refuses Seek Dock with these limits (None: it does not)."""
+        if self._seek_ok:
+            return None
+        return (f"limits.speed_mm_s >= {SEEK_DOCK_WHEEL_MM_S:g} (the robot's Seek Dock routine "
+                f"turns its wheels at up to that; the safety filter refuses it under "
+                f"{self._vmax:g} mm/s)")
+
     def filter(self, command: Command, packet: Packet | None) -> Command:
         mode, right, left = command
         if not math.isfinite(mode + right + left) or mode not in (DRIVE, SEEK_DOCK, DRIVE_SAFE):
@@ -208,7 +225,9 @@ class Create2(Device):
         if packet is not None and (packet[self._drop[0]] or packet[self._drop[1]]):
             return STOP
         if mode == SEEK_DOCK:  # the robot drives itself; the wheel fields are unused
-            return (SEEK_DOCK, 0.0, 0.0)
+            # its routine turns the wheels at up to SEEK_DOCK_WHEEL_MM_S: refused under a lower
+            # limit (found by bench/envelope.py: Create-Mover's 150 mm/s)
+            return (SEEK_DOCK, 0.0, 0.0) if self._seek_ok else STOP
         v = self._vmax
         right = float(round(max(-v, min(v, right))))
         left = float(round(max(-v, min(v, left))))

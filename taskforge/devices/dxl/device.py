@@ -6,11 +6,12 @@ Command field: goal_current_ma.
 
 Safety filter (every read-write cycle, on both clocks, before the command reaches the servo):
 the current is clamped to ``limits.current_ma``; above ``limits.temperature_c`` the current is
-zero; inside ``limits.angle_deg``, a horn moving toward a limit faster than it can stop before it
-(stopping distance ``v^2 / (2 brake_decel)`` plus one cycle of travel) is braked with the full
-current; outside, the command pushes back inside (with at least ``push_back_ma``, and the full
-current while the horn still moves away), toward the nearer limit around the circle, so a
-position that wrapped past +-180 deg is pushed back the short way.
+zero; inside ``limits.angle_deg``, a horn moving toward a limit faster than it can stop a tick
+before it (stopping distance ``v^2 / (2 brake_decel)`` plus one cycle of travel) is braked with
+the full current, and a command pushing toward a limit is zeroed when the horn, pushed for the
+coming cycle, could not stop a tick before it; outside, the command pushes back inside (with at
+least ``push_back_ma``, and the full current while the horn still moves away), toward the nearer
+limit around the circle, so a position that wrapped past +-180 deg is pushed back the short way.
 """
 
 from __future__ import annotations
@@ -80,6 +81,17 @@ class DxlParams(DeviceParams):
 
 
 _SPEED_MAX = 1023 * units.RAD_S_PER_SPEED_UNIT
+_TICK_RAD = 2.0 * math.pi / units.TICK_MAX  # one Present Position tick
+
+
+def _pushed_reach(u: float, two_a: float, rw: float) -> float:
+    """How far toward a limit a horn at speed ``u`` toward it (negative: away) travels when a
+    command pushes it that way at the braking figure's acceleration for one cycle, then it
+    brakes (the braking deceleration also bounds what the same current can accelerate)."""
+    u = u if u > 0.0 else 0.0
+    a = 0.5 * two_a
+    u1 = u + a * rw
+    return u * rw + 0.5 * a * rw * rw + u1 * u1 / two_a
 
 
 @register("device", "dxl_mx64")
@@ -139,30 +151,41 @@ class DxlMX64(Device):
 
     def filter(self, command: Command, packet: Packet | None) -> Command:
         i = command[0]
-        if i != i:  # NaN never reaches the servo
-            return (0.0,)
+        push = self._push
+        if i != i:  # NaN never reaches the servo: zero current, still braked before a limit
+            i, push = 0.0, 0.0
         imax = self._imax
         i = imax if i > imax else (-imax if i < -imax else i)
         if packet is not None:
             if packet[6] > self._tmax:
                 return (0.0,)
             if not self._full_circle:
-                i = self._guard_angle(i, packet[1], packet[2])
+                i = self._guard_angle(i, packet[1], packet[2], push)
         return (i,)
 
-    def _guard_angle(self, i: float, pos: float, vel: float) -> float:
+    def _guard_angle(self, i: float, pos: float, vel: float, push: float) -> float:
         lo, hi, imax = self._lo, self._hi, self._imax
         if lo <= pos <= hi:
-            reach = vel * vel / self._two_a + abs(vel) * self._rw_s  # to stop, with one cycle
-            if vel < 0.0 and pos - reach <= lo:
+            two_a, rw = self._two_a, self._rw_s
+            # the reading may lie half a tick from the horn, and a limit need not fall on a
+            # tick: keep a tick clear of it
+            lo_in, hi_in = lo + _TICK_RAD, hi - _TICK_RAD
+            reach = vel * vel / two_a + abs(vel) * rw  # to stop, with one cycle
+            if vel < 0.0 and pos - reach <= lo_in:
                 return imax
-            if vel > 0.0 and pos + reach >= hi:
+            if vel > 0.0 and pos + reach >= hi_in:
                 return -imax
+            # a command toward a limit accelerates the horn for a whole cycle before the next
+            # packet can brake it: refuse it when the horn could not stop inside after that
+            if i < 0.0 and pos - _pushed_reach(-vel, two_a, rw) <= lo_in:
+                return 0.0
+            if i > 0.0 and pos + _pushed_reach(vel, two_a, rw) >= hi_in:
+                return 0.0
             return i
         # outside: back toward the nearer limit around the circle
         if (lo - pos) % (2 * math.pi) <= (pos - hi) % (2 * math.pi):
-            return imax if vel < 0.0 else max(i, self._push)
-        return -imax if vel > 0.0 else min(i, -self._push)
+            return imax if vel < 0.0 else max(i, push)
+        return -imax if vel > 0.0 else min(i, -push)
 
     def make_sim(self, rng: np.random.Generator) -> SimDevice:
         return DxlSim(self.params.sim)

@@ -365,7 +365,7 @@ class UR5(Device):
     def _speedj_stops_inside(self, q, v, qd) -> bool:
         """``_stop_inside(q, v, _next_speed(v, qd))`` fused into one pass: the filter's hot
         path runs every 8 ms cycle, and the in-process simulator many times faster (the two
-        are tested equal)."""
+        are tested equal). Both check the stopping point and the end of the coming cycle."""
         step = self._accel * self._rw_s
         m = 0.0
         for c, w in zip(qd, v):
@@ -384,18 +384,20 @@ class UR5(Device):
                 lead = -w1
         k = lead / (2.0 * self._accel)
         h = 0.5 * self._rw_s
-        rest = []
+        rest, end = [], []
         reverses = False
         for qj, w, w1, lo, hi in zip(q, v, v1, self._jlo, self._jhi):
-            x = qj + (w + w1) * h + w1 * k
+            e = qj + (w + w1) * h
+            x = e + w1 * k
             if not lo <= x <= hi:
                 return False
             if w * w1 < 0.0:
                 reverses = True
             rest.append(x)
+            end.append(e)
         if reverses and not self._turns_inside(q, v, v1, self._rw_s):
             return False
-        return self.box_inside(self.flange(rest))
+        return self.box_inside(self.flange(rest)) and self.box_inside(self.flange(end))
 
     def _turns_inside(self, q, v, v1, rw: float) -> bool:
         """A joint that reverses within the cycle: its turning point must be inside too."""
@@ -428,8 +430,13 @@ class UR5(Device):
         lead = max(max(v1), -min(v1))
         k = lead / (2.0 * (accel or self._accel))
         h = 0.5 * rw
-        rest = [qj + (w + w1) * h + w1 * k for qj, w, w1 in zip(q, v, v1)]
+        end = [qj + (w + w1) * h for qj, w, w1 in zip(q, v, v1)]
+        rest = [e + w1 * k for e, w1 in zip(end, v1)]
         if not self.joints_inside(rest) or not self.box_inside(self.flange(rest)):
+            return False
+        # where the next packet finds the flange: off the straight line to the stopping point
+        # when the command turns the arm around next to a wall (found by bench/envelope.py)
+        if rw and not self.box_inside(self.flange(end)):
             return False
         return self._turns_inside(q, v, v1, rw)
 

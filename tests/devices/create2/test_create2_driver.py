@@ -170,7 +170,8 @@ def test_driver_pickles_before_open_and_a_copy_never_shares_the_port(serve, make
 
 
 def test_every_stat_key_is_mirrored_into_shared_memory():
-    assert set(STAT_KEYS) <= set(DRIVER_STAT_KEYS)
+    assert set(STAT_KEYS) <= set(DRIVER_STAT_KEYS) | set(Create2.stat_keys)
+    assert "missed_frames" in Create2.stat_keys  # lost frames reach telemetry
 
 
 def test_the_device_makes_this_driver():
@@ -518,3 +519,12 @@ def test_rescue_stops_the_wheels_first_without_a_reset(monkeypatch):
     assert time.monotonic() - t < 0.5
     assert written == [oi.drive_direct(0, 0), oi.pause_stream(), b"<closed>"]
     assert oi.reset() not in written
+
+
+def test_the_seek_dock_wheel_speed_matches_the_arena():
+    from taskforge.devices.create2.arena import ArenaParams
+    from taskforge.devices.create2.device import SEEK_DOCK_WHEEL_MM_S
+
+    p = ArenaParams()
+    fastest = max(p.seek_forward_mm_s, p.seek_slow_mm_s, p.seek_spin_mm_s, p.seek_steer_mm_s)
+    assert fastest == SEEK_DOCK_WHEEL_MM_S

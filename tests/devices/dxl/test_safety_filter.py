@@ -114,9 +114,13 @@ PUSH_CASES = [
     pytest.param(1.0, -20.0, -50.0, id="above-weak-inward-raised"),
     pytest.param(1.0, -80.0, -80.0, id="above-strong-inward-kept"),
     pytest.param(30.0, -500.0, -100.0, id="above-inward-clamped"),
-    # inside (and on the edges): untouched
-    pytest.param(-150.0, -80.0, -80.0, id="on-low-edge"),
-    pytest.param(0.0, 80.0, 80.0, id="on-high-edge"),
+    # on the edges: an outward push is refused (it would carry the horn past the limit before
+    # the next packet; found by bench/envelope.py), an inward one kept
+    pytest.param(-150.0, -80.0, 0.0, id="on-low-edge"),
+    pytest.param(0.0, 80.0, 0.0, id="on-high-edge"),
+    pytest.param(-150.0, 80.0, 80.0, id="on-low-edge-inward"),
+    pytest.param(0.0, -80.0, -80.0, id="on-high-edge-inward"),
+    # inside: untouched
     pytest.param(-75.0, -80.0, -80.0, id="inside"),
 ]
 
