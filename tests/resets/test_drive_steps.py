@@ -275,4 +275,4 @@ def test_seek_dock_under_a_limit_below_the_routines_speed_is_a_config_error():
     with pytest.raises(ConfigError) as err:
         compose_task(config([seek()], speed_limit=150))
     assert err.value.path == "task.reset[0].device"
-    assert "Seek Dock routine turns its wheels at up to 168" in str(err.value)
+    assert "limits.speed_mm_s >= 168 (the robot's Seek Dock routine" in str(err.value)
