@@ -248,3 +248,20 @@ def test_a_channel_without_extras_has_only_the_standard_counters(channel):
 def test_bad_extra_counter_names_are_refused(names, match):
     with pytest.raises(ValueError, match=match):
         ChannelLayout(1, 1, 1, names)
+
+
+@pytest.mark.parametrize(("driver_module", "device_module", "device_class"), [
+    ("taskforge.devices.dxl.driver", "taskforge.devices.dxl.device", "DxlMX64"),
+    ("taskforge.devices.ur.driver", "taskforge.devices.ur.device", "UR5"),
+    ("taskforge.devices.create2.driver", "taskforge.devices.create2.device", "Create2"),
+])
+def test_every_counter_of_a_built_in_driver_reaches_telemetry(driver_module, device_module,
+                                                                device_class):
+    import importlib
+
+    from taskforge.runtime.shm import DRIVER_STAT_KEYS
+
+    keys = importlib.import_module(driver_module).STAT_KEYS
+    device = getattr(importlib.import_module(device_module), device_class)
+    assert set(keys) <= set(DRIVER_STAT_KEYS) | set(device.stat_keys)
+    ChannelLayout(1, 1, 1, device.stat_keys)

@@ -59,6 +59,7 @@ STAT_KEYS = (
     "wake_unsupported",
     "implausible_odometry",
     "retries",
+    "missed_frames",
 )
 #: Counters of the stream reader mirrored into :attr:`Create2Driver.stats`.
 _READER_KEYS = ("checksum_errors", "bad_frames", "implausible", "discarded_bytes", "resyncs")
@@ -146,10 +147,6 @@ class Create2Driver(Driver):
                                       else (STREAM_IDS, ()))
         self.stats: dict[str, int] = dict.fromkeys(STAT_KEYS, 0)
         self.rx_time = 0.0
-        #: stream slots (15 ms) that brought no valid frame, estimated from arrival times: lost
-        #: frames (a dropped message) and refused ones alike. Not in ``stats``: the shared
-        #: memory layout (``runtime.shm.DRIVER_STAT_KEYS``) has no key for it yet.
-        self.missed_frames = 0
         self.last_frame: oi.Frame | None = None
         self.oi_mode: int | None = None
         self.banner = ""
@@ -178,6 +175,13 @@ class Create2Driver(Driver):
         return self._serial is not None
 
     # -- lifecycle ----------------------------------------------------------------------------
+    @property
+    def missed_frames(self) -> int:
+        """Stream slots (15 ms) that brought no valid frame, estimated from arrival times: lost
+        frames (a dropped message) and refused ones alike (``stats["missed_frames"]``, declared
+        in ``Create2.stat_keys`` so that telemetry carries it)."""
+        return self.stats["missed_frames"]
+
     def open(self) -> None:
         """The study's connection sequence, up to the first valid frame (idempotent)."""
         if self._serial is not None:
@@ -324,7 +328,7 @@ class Create2Driver(Driver):
                 self.stats["timeouts"] += 1
                 raise DeviceError(self.port, self._no_frame_reason() + self._last_error())
             now = time.monotonic()
-            self.missed_frames += _missed(now - self._last_valid, len(frames))
+            self.stats["missed_frames"] += _missed(now - self._last_valid, len(frames))
             self.rx_time = self._last_valid = now
             self._restreamed = None
             self.stats["skipped"] += len(frames) - 1

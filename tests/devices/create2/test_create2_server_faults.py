@@ -360,13 +360,3 @@ def test_the_cli_serves_faults_to_the_driver_and_reports_them(tmp_path):
     assert [k for k, _ in faults["onsets"]] == ["silent"]
     assert faults["onsets"][0][1] == pytest.approx(0.3, abs=0.02)
     assert data["command_counts"]["drive_direct"] >= 2  # the re-request's and close's stops
-
-
-
-@pytest.mark.xfail(strict=True, reason="runtime/shm.py (not this task's file): DRIVER_STAT_KEYS "
-                   "has no key for lost stream frames, so Create2Driver.missed_frames cannot be "
-                   "in driver.stats (STAT_KEYS must be mirrored) nor reach timing.json")
-def test_missed_frames_are_a_mirrored_driver_stat():
-    from taskforge.runtime.shm import DRIVER_STAT_KEYS
-
-    assert "missed_frames" in DRIVER_STAT_KEYS
