@@ -1,219 +1,528 @@
-"""Faults on the Dynamixel path, measured: corruption, a lost servo, a dead env process.
+"""Every task through every fault, measured: what was corrupted, what got through, what the run did.
 
-Sections (each prints its figures):
+Part 1, corruption at the driver (every packet checked). The robot's protocol server corrupts
+what it sends at a rate (``--fault corrupt=RATE``) and records every message as built and as
+sent; the real driver runs ``--packets`` read-write cycles against it, and each packet the
+driver accepted is compared with what the device really sent. Printed per robot: messages
+corrupted, corrupted ones the format's own check would let through, packets accepted, corrupt
+packets accepted (the figure that must be 0).
 
-1. corruption at the driver: the MX-64 protocol server flips bits in its replies at a rate; the
-   real ``DxlDriver`` reads the block N times. Every reply is logged by the server as built and
-   as sent, so each packet the driver accepted is checked against what the servo really said:
-   corrupted replies, those that still pass the 1-byte checksum, and corrupt packets accepted.
-2. a whole run on the wall clock with 1 % corrupted bytes: does it complete, and what was counted.
-3. the servo lost mid-run (server killed; servo that stops answering): time from the fault to
-   the ``DeviceError`` naming the port, and for the silent servo the time until zero current is
-   written to it.
-4. the env process killed (SIGKILL) mid-episode while commanding 50 mA: time until the device
-   loop writes zero current to the servo, over several trials (the server logs every Goal Torque
-   write with its monotonic time).
+Part 2, each task through each fault (a whole ``taskforge run`` on the wall clock, in this
+process, with the device loop in its own process and the robot's server in a thread of this one).
+The fault begins ``--at`` seconds after the driver first talks to the server. Columns:
 
-Usage: python bench/faults.py [--reads 20000] [--trials 5] [--steps 1000]
+* ``corrupted``: messages the server corrupted; ``rejected``: packets the driver rejected and
+  counted (checksum, framing, plausibility); ``lost``: timeouts, missed frames and the like;
+* ``outcome``: ``completed``, or ``stopped:`` and the error the run failed with;
+* ``detect``: from the fault's onset to its detection (the first rejected or lost packet
+  counted, read from the device loop's shared counters every 2 ms; or the DeviceError);
+* ``safe``: from the onset to the first safe command the device received (``-``: the run went on;
+  for a fault that stops the run, this must be short);
+* ``episodes``: rows in ``episodes.csv`` / episodes begun (equal: nothing lost).
+
+Usage: python bench/faults.py [--tasks dxl_reacher,...] [--faults corrupt,drop,...]
+       [--at 2.0] [--run-s 6.0] [--packets 5000]
 """
 
 from __future__ import annotations
 
 import argparse
-import signal
-import subprocess
+import contextlib
+import csv
+import math
 import sys
 import tempfile
+import threading
 import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
-from taskforge.config import load_task
-from taskforge.devices.dxl import protocol as p1
-from taskforge.devices.dxl.driver import DxlDriver
-from taskforge.devices.dxl.server import DxlServer, serve_subprocess
+from taskforge.config import load_config
+from taskforge.devices.faults import Fault, parse_fault
 from taskforge.env import TimedEnv
 from taskforge.errors import DeviceError
+from taskforge.run import execute, prepare
 
-HOLD_ACTION = 0.5  # 50 mA on DXL-Reacher
+TASKS = ("dxl_reacher", "dxl_tracker", "ur_reacher_2", "ur_reacher_6", "create_mover",
+         "create_docker")
+LINK = ("corrupt=0.01", "drop=0.05", "delay=0.3/1.5", "disconnect", "silent")
+#: packets the driver refused (bytes skipped while resyncing are not counted here)
+REJECT_KEYS = ("checksum_errors", "bad_replies", "implausible", "protocol_errors", "bad_frames",
+               "implausible_odometry", "late_replies")
+LOST_KEYS = ("timeouts", "skipped", "missed_frames", "disconnects", "reconnects")
+#: counters of a device fault the driver saw (not losses: the device said so)
+FAULT_KEYS = ("alarms", "protective_stops", "passive_transitions")
 
 
-# -- 1. corruption at the driver ------------------------------------------------------------
-def corruption_at_driver(rate: float, reads: int, seed: int = 1) -> dict:
-    server = DxlServer(seed=seed, record_replies=True, position_rad=-1.0)
-    path = server.start()
-    driver = DxlDriver(path, dxl_id=1, timeout_s=0.005, max_failures=10**9)
+# -- robots -----------------------------------------------------------------------------------
+@dataclass
+class Robot:
+    """How to serve one robot with faults, point a task at it and read what it received."""
+
+    name: str
+    device: str  #: the device key in the task files
+    serve: Callable[[list[Fault]], contextlib.AbstractContextManager]  #: yields the server
+    overrides: Callable[[object], list[str]]  #: the task overrides pointing at the server
+    safe_times: Callable[[object], list[float]]  #: arrival times of safe commands
+    device_faults: tuple[str, ...] = ()
+    tasks: tuple[str, ...] = ()
+
+
+@contextlib.contextmanager
+def _started(server) -> Iterator:
+    server.start()
+    try:
+        yield server
+    finally:
+        server.stop()
+
+
+def _dxl() -> Robot:
+    from taskforge.devices.dxl import server as mod
+
+    def serve(faults):
+        return _started(mod.DxlServer(faults=faults, seed=1))
+
+    return Robot(
+        "dxl", "dxl", serve,
+        lambda s: [f"task.devices.dxl.transport=serial://{s.path}"],
+        lambda s: [t for t, ma in list(s.commands) if ma == 0.0],
+        tuple(mod.DEVICE_FAULTS), ("dxl_reacher", "dxl_tracker"))
+
+
+def _ur5() -> Robot:
+    from taskforge.devices.ur import server as mod
+
+    def serve(faults):
+        return _started(mod.UR5Server(faults=faults))
+
+    def overrides(s):
+        port, dash = s.ports
+        return ["task.devices.ur5.host=127.0.0.1", f"task.devices.ur5.port={port}",
+                f"task.devices.ur5.dashboard_port={dash}"]
+
+    def safe(s):
+        return [t for t, script, _ in list(s.received)
+                if script.kind == "stopj" or (script.kind == "speedj" and not any(script.q))]
+
+    return Robot("ur5", "ur5", serve, overrides, safe, tuple(mod.DEVICE_FAULTS),
+                 ("ur_reacher_2", "ur_reacher_6"))
+
+
+def _create2() -> Robot:
+    from taskforge.devices.create2 import protocol as oi
+    from taskforge.devices.create2 import server as mod
+
+    def serve(faults):
+        return _started(mod.Create2Server(faults=faults, seed=1))
+
+    def safe(s):
+        return [t for t, c in list(s.commands)
+                if (c.opcode == oi.DRIVE_DIRECT and tuple(c.args) == (0, 0))
+                or c.opcode in (oi.STOP, oi.RESET)]
+
+    return Robot("create2", "create2", serve,
+                 lambda s: [f"task.devices.create2.transport=serial://{s.path}",
+                            "task.devices.create2.boot_wait_s=0.0"],
+                 safe, tuple(mod.DEVICE_FAULTS), ("create_mover", "create_docker"))
+
+
+def robots() -> dict[str, Robot]:
+    return {r.name: r for r in (_dxl(), _ur5(), _create2())}
+
+
+# -- part 1: corruption at the driver, every packet checked ----------------------------------
+@dataclass
+class AtDriver:
+    robot: str
+    what: str
+    sent: int
+    corrupted: int
+    pass_check: int | str  #: corrupted messages the format's own check (checksum) lets through
+    accepted: int
+    corrupt_accepted: int
+    note: str = ""
+
+
+def dxl_at_driver(rate: float, packets: int) -> AtDriver:
+    """The real DxlDriver reads the control-table block ``packets`` times while the server
+    corrupts its replies; each accepted block is compared with the reply as built."""
+    from taskforge.devices.dxl import protocol as p1
+    from taskforge.devices.dxl.driver import DxlDriver
+    from taskforge.devices.dxl.server import DxlServer
+
+    server = DxlServer(seed=1, record_replies=True, position_rad=-1.0)
+    server.start()
+    driver = DxlDriver(server.path, dxl_id=1, timeout_s=0.005, max_failures=10**9)
+    accepted = []
     try:
         driver.open()  # set up on a clean line; what is measured is the cycle
-        server.corrupt_rate = rate
+        server.inject(Fault("corrupt", rate=rate))
         first = len(_block_replies(server))
-        accepted = []
-        for k in range(reads):
+        for k in range(packets):
             current = 80.0 if (k // 50) % 2 else -80.0  # keep the horn moving
             accepted.append(driver.exchange((current,)) is not None)
         time.sleep(0.05)
-        replies = _block_replies(server)[first:first + reads]
+        replies = _block_replies(server)[first:first + packets]
     finally:
         driver.close()
         server.stop()
     corrupted = [built != sent for built, sent in replies]
-    passes = [c and _valid_block(sent) for c, (_, sent) in zip(corrupted, replies)]
-    bad_accepted = sum(a and c for a, c in zip(accepted, corrupted))
-    return {"rate": rate, "reads": reads, "corrupted": sum(corrupted),
-            "pass_checksum": sum(passes), "accepted": sum(accepted),
-            "corrupt_accepted": bad_accepted, "stats": dict(driver.stats)}
+
+    def passes(frame: bytes) -> bool:
+        try:
+            return len(p1.decode_status(frame).params) == 74
+        except Exception:
+            return False
+
+    pass_check = sum(c and passes(sent) for c, (_, sent) in zip(corrupted, replies))
+    bad = sum(a and c for a, c in zip(accepted, corrupted))
+    stats = driver.stats
+    return AtDriver("dxl", "74-byte block reads", len(replies), sum(corrupted), pass_check,
+                    sum(accepted), bad, f"driver: checksum {stats['checksum_errors']}, "
+                    f"implausible {stats['implausible']}, bad replies {stats['bad_replies']}, "
+                    f"timeouts {stats['timeouts']}")
 
 
-def _block_replies(server: DxlServer) -> list[tuple[bytes, bytes]]:
+def _block_replies(server) -> list[tuple[bytes, bytes]]:
     with server.lock:
         log = list(server.reply_log or [])
-    return [(b, s) for b, s in log if len(b) == 6 + 74]
+    return [(b, s) for b, s in log if len(b) == 6 + 74 and s]
 
 
-def _valid_block(frame: bytes) -> bool:
+def create2_at_driver(rate: float, packets: int) -> AtDriver:
+    """The real Create2Driver reads ``packets`` stream frames while the server corrupts them;
+    each accepted frame is compared with the frames as built."""
+    from taskforge.devices.create2.driver import Create2Driver
+    from taskforge.devices.create2.server import Create2Server
+
+    server = Create2Server(record_frames=True, seed=7)
+    server.start()
+    driver = Create2Driver(server.path, boot_wait_s=0.0)
+    accepted = []
     try:
-        return len(p1.decode_status(frame).params) == 74
-    except Exception:
-        return False
-
-
-# -- 2. a run with corruption -------------------------------------------------------------
-def corrupted_run(steps: int) -> dict:
-    task = load_task("dxl_reacher", ["task.devices.dxl.sim.corrupt_rate=0.01"])
-    env = TimedEnv(task, clock="wall")
-    rng = np.random.default_rng(0)
-    episodes, outcome = 0, "completed"
-    try:
-        env.reset(seed=0)
-        for _ in range(steps):
-            _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, 1))
-            if term or trunc:
-                episodes += 1
-                env.reset()
-    except DeviceError as exc:
-        outcome = f"stopped: {exc}"
+        driver.open()
+        server.inject(Fault("corrupt", rate=rate))
+        for k in range(packets):
+            driver.exchange((0.0, float(28 * (k % 5)), 28.0))
+            accepted.append(driver.last_frame.raw)
+        with server.lock:
+            records = list(server.sent_frames)
     finally:
-        env.close()
-    return {"outcome": outcome, "episodes": episodes, "counters": env.last_telemetry["dxl"]}
+        driver.close()
+        server.stop()
+    built = {b for b, _ in records}
+    corrupted = [(b, s) for b, s in records if b != s]
+    passing = sum(sum(s) & 0xFF == 0 for _, s in corrupted)
+    stats = driver.stats
+    return AtDriver("create2", "127-byte stream frames", len(records), len(corrupted), passing,
+                    len(accepted), sum(r not in built for r in accepted),
+                    f"driver: checksum {stats['checksum_errors']}, copies disagreeing "
+                    f"{stats['implausible']}, odometry out of bounds "
+                    f"{stats['implausible_odometry']}, resyncs {stats['resyncs']}")
 
 
-# -- 3. the servo lost ----------------------------------------------------------------------
-def servo_lost(kind: str) -> dict:
-    with tempfile.TemporaryDirectory() as tmp:
-        log = Path(tmp) / "commands.csv"
-        args = ["--log", str(log)] + (["--no-reply-after", "3.0"] if kind == "silent" else [])
-        with serve_subprocess(args) as (path, proc):
-            t_started = time.monotonic()  # the silent servo's clock starts with the server
-            task = load_task("dxl_reacher", [f"task.devices.dxl.transport=serial://{path}"])
-            env = TimedEnv(task, clock="wall")
-            try:
-                env.reset(seed=0)
-                t_fault = t_started + 3.0 if kind == "silent" else None
-                t_kill = time.monotonic() + 1.0
-                while True:
-                    if kind == "killed" and t_fault is None and time.monotonic() > t_kill:
-                        t_fault = time.monotonic()
-                        proc.send_signal(signal.SIGKILL)
-                    _, _, term, trunc, _ = env.step([HOLD_ACTION])
-                    if term or trunc:
-                        env.reset()
-            except DeviceError as exc:  # from a step or from a reset step's wait
-                t_error, message = time.monotonic(), str(exc)
-            finally:
-                env.close()
-        zero = _first_zero_after(log, t_fault) if kind == "silent" else None
-    return {"fault": kind, "detect_s": t_error - t_fault, "names_port": path in message,
-            "message": message, "zero_after_fault_s": zero}
+def ur_at_driver(rate: float, packets: int) -> AtDriver:
+    """The UR5 driver's framing and consistency check (``MessageFramer`` + ``StreamCheck``, as
+    ``UR5Driver._feed`` runs them) over ``packets`` real-time messages of a moving arm, built by
+    the controller model and corrupted by the server's injector; each accepted message is
+    compared with the one built. Offline, so that every message can be paired with its truth
+    (over TCP the driver sees only the newest of each cycle). The format has no checksum."""
+    from taskforge.devices.faults import FaultInjector
+    from taskforge.devices.ur import protocol as urp
+    from taskforge.devices.ur.device import PACKET_FIELDS, packet_from_state
+    from taskforge.devices.ur.driver import ConsistencyBounds, StreamCheck
+    from taskforge.devices.ur.server import UR5Server
+    from taskforge.errors import ProtocolError
+
+    stream = _ur_stream(UR5Server(q0=(1.5, -2.0, 1.4, -0.7, 1.6, 1.0)), packets)
+    injector = FaultInjector([Fault("corrupt", rate=rate)], seed=11)
+    injector.arm(0.0)
+    framer, check = urp.MessageFramer(), StreamCheck(ConsistencyBounds())
+    corrupted = accepted = wrong = material = 0
+    first = True
+    for raw in stream:
+        data = injector.garble(raw, 1.0)
+        corrupted += data != raw
+        try:
+            states = framer.feed(data)
+            if any(st.size != 1060 for st in states):
+                raise ProtocolError("size changed")  # the driver reconnects
+        except ProtocolError:
+            framer.reset()
+            check.reset()
+            first = True
+            continue
+        for st in states:
+            if check.accept(st) is not None:
+                continue
+            if first:  # a new connection's first message is the reference, not data
+                first = False
+                continue
+            accepted += 1
+            got, truth = (packet_from_state(x, "study") for x in (st, urp.decode_message(raw)))
+            if got != truth:
+                wrong += 1
+                material += any(abs(a - b) > _UR_RESOLUTION.get(f.unit, 1e-4)
+                                for f, a, b in zip(PACKET_FIELDS, got, truth))
+    return AtDriver("ur5", "1060-byte real-time msgs", len(stream), corrupted,
+                    "no checksum", accepted, material,
+                    f"accepted with any difference {wrong} (last bits of doubles); "
+                    f"corrupt-accepted counts those off by more than the sensors' resolution")
 
 
-def _first_zero_after(log: Path, t: float) -> float | None:
-    for line in log.read_text().splitlines():
-        ts, ma = (float(x) for x in line.split(","))
-        if ts > t and ma == 0.0:
-            return ts - t
-    return None
+#: what a UR5 reading can be off by and still be the same reading (encoder: about 1e-5 rad)
+_UR_RESOLUTION = {"rad": 1e-4, "rad/s": 1e-3, "m": 1e-4, "s": 1e-4}
 
 
-# -- 4. the env process killed --------------------------------------------------------------
-def env_killed(trials: int) -> list[float | None]:
-    out = []
-    for trial in range(trials):
-        with tempfile.TemporaryDirectory() as tmp:
-            log = Path(tmp) / "commands.csv"
-            with serve_subprocess(["--log", str(log)]) as (path, _proc):
-                child = subprocess.Popen(
-                    [sys.executable, __file__, "--env-child", path],
-                    stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-                try:
-                    line = child.stdout.readline()
-                    if "stepping" not in line:
-                        raise RuntimeError(f"env child did not start: {line!r}")
-                    time.sleep(0.3 + 0.137 * trial)  # somewhere mid-episode
-                    t_kill = time.monotonic()
-                    child.send_signal(signal.SIGKILL)
-                    child.wait(5)
-                    time.sleep(0.5)
-                    out.append(_first_zero_after(log, t_kill))
-                finally:
-                    if child.poll() is None:
-                        child.kill()
-                    child.stdout.close()
+def _ur_stream(server, n: int) -> list[bytes]:
+    """``n`` real-time messages of a moving arm (speedj, movej, servoj and stopj phases)."""
+    from taskforge.devices.ur import protocol as urp
+
+    m, period, out = server.model, 0.008, []
+    for k in range(n):
+        phase, first = (k // 150) % 4, k % 150 == 0
+        if phase == 0:
+            m.execute(urp.Script("speedj", (0.3 * math.sin(k / 20), -0.2, 0.25, 0.1, -0.3, 0.4),
+                                 a=1.4, t=period))
+        elif phase == 1 and first:
+            m.execute(urp.Script("movej", tuple(q + 0.2 for q in m.q), a=1.4, v=1.05))
+        elif phase == 2:
+            m.execute(urp.Script("servoj", tuple(q + 0.002 * math.cos(k / 7) for q in m.q),
+                                 a=1.4, v=1.05, t=period))
+        elif phase == 3 and first:
+            m.execute(urp.Script("stopj", None, a=3.0))
+        m.step(period)
+        out.append(urp.encode_message(server._state(), 1060))
     return out
 
 
-def _env_child(path: str) -> None:
-    task = load_task("dxl_reacher", [f"task.devices.dxl.transport=serial://{path}",
-                                     "task.timing.episode=60.0"])
-    env = TimedEnv(task, clock="wall")
-    env.reset(seed=0)
-    print("stepping", flush=True)
-    while True:
-        env.step([HOLD_ACTION])
+def print_at_driver(r: AtDriver) -> None:
+    print(f"  {r.robot:8s} {r.what:24s} {r.sent:7d} {r.corrupted:9d} {r.pass_check!s:>10} "
+          f"{r.accepted:8d} {r.corrupt_accepted:16d}   {r.note}", flush=True)
 
 
-# -- main -----------------------------------------------------------------------------------
-def main() -> None:
+# -- part 2: one run through one fault --------------------------------------------------------
+@dataclass
+class Probe:
+    """Watches the run from outside: the env it uses, episodes begun, the first counted
+    reject or loss after the fault (from the device loop's shared counters) and the time a
+    step or reset first raised DeviceError."""
+
+    episodes: int = 0
+    env: TimedEnv | None = None
+    error_at: float | None = None
+    counters: list[tuple[float, dict]] = field(default_factory=list)
+    _stop: threading.Event = field(default_factory=threading.Event)
+
+    @contextlib.contextmanager
+    def watching(self) -> Iterator[Probe]:
+        real_reset, real_step, probe = TimedEnv.reset, TimedEnv.step, self
+
+        def reset(env, **kw):
+            probe.env = env
+            try:
+                out = real_reset(env, **kw)
+            except DeviceError:
+                probe.error_at = probe.error_at or time.monotonic()
+                raise
+            probe.episodes += 1
+            return out
+
+        def step(env, action):
+            try:
+                return real_step(env, action)
+            except DeviceError:
+                probe.error_at = probe.error_at or time.monotonic()
+                raise
+
+        TimedEnv.reset, TimedEnv.step = reset, step
+        poller = threading.Thread(target=self._poll, daemon=True)
+        poller.start()
+        try:
+            yield self
+        finally:
+            TimedEnv.reset, TimedEnv.step = real_reset, real_step
+            self._stop.set()
+            poller.join(2.0)
+
+    def _poll(self) -> None:
+        last = None
+        while not self._stop.wait(0.002):
+            env = self.env
+            runtime = getattr(env, "_runtime", None) if env is not None else None
+            if runtime is None:
+                continue
+            with contextlib.suppress(Exception):  # the runtime may be closing under us
+                tele = runtime.telemetry()
+                flat = {k: v for dev in tele.values() for k, v in dev.items()
+                        if isinstance(v, (int, float))}
+                snapshot = {k: flat.get(k, 0) for k in (*REJECT_KEYS, *LOST_KEYS, *FAULT_KEYS)}
+                if snapshot != last:
+                    self.counters.append((time.monotonic(), snapshot))
+                    last = snapshot
+
+    def first_change_after(self, t: float) -> float | None:
+        """When a reject/loss counter first rose after ``t``."""
+        before = None
+        for ts, snap in self.counters:
+            if ts <= t:
+                before = snap
+                continue
+            if before is None or any(snap[k] > before.get(k, 0) for k in snap):
+                return ts
+            before = snap
+        return None
+
+
+@dataclass
+class Row:
+    task: str
+    fault: str
+    corrupted: int | str = "-"
+    rejected: int | str = "-"
+    lost: int | str = "-"
+    outcome: str = ""
+    detect_ms: float | None = None
+    safe_ms: float | None = None
+    logged: int = 0
+    begun: int = 0
+
+
+def run_once(robot: Robot, task: str, fault: Fault | None, run_s: float, tmp: Path) -> Row:
+    label = str(fault) if fault is not None else "none"
+    row = Row(task, label)
+    with robot.serve([fault] if fault is not None else []) as server:
+        overrides = [f"task={task}", "agent=random", "clock=wall", "seed=0", "progress=false",
+                     "tensorboard=false", f"steps={_steps(task, run_s)}",
+                     *robot.overrides(server)]
+        prep = prepare(load_config(overrides))
+        run_dir = tmp / f"{task}-{label}".replace("/", "_").replace("@", "_")
+        with Probe().watching() as probe:
+            try:
+                summary = execute(prep, run_dir)
+                row.outcome = summary["status"]
+            except DeviceError as exc:
+                row.outcome = f"stopped: {exc.cause}"
+            except Exception as exc:  # a bug: show it, do not hide it in a table
+                row.outcome = f"FAILED: {type(exc).__name__}: {exc}"
+        time.sleep(0.2)  # the loop's safe command on its way out reaches the server
+        onset = min((t for t, _ in server.faults.events), default=None)
+        counts = server.faults.counts
+        tele = _final_counters(run_dir)
+    row.corrupted = counts.get("corrupted_messages", 0)
+    row.rejected = sum(tele.get(k, 0) for k in REJECT_KEYS)
+    row.lost = sum(tele.get(k, 0) for k in LOST_KEYS)
+    row.logged, row.begun = _rows(run_dir / "episodes.csv"), probe.episodes
+    if onset is not None:
+        detected = [t for t in (probe.first_change_after(onset), probe.error_at) if t]
+        row.detect_ms = (min(detected) - onset) * 1e3 if detected else None
+        if row.outcome.startswith("stopped"):
+            safe = [t for t in robot.safe_times(server) if t >= onset]
+            row.safe_ms = (safe[0] - onset) * 1e3 if safe else math.inf
+            if not safe and fault.kind == "disconnect":
+                row.safe_ms = None
+                row.outcome += " [the link is gone: no command can reach the device]"
+    elif fault is not None:
+        row.outcome += " (fault never began: the run ended first)"
+    return row
+
+
+def _steps(task: str, run_s: float) -> int:
+    from taskforge.config import load_task
+
+    return max(1, math.ceil(run_s / load_task(task).timing.action_cycle))
+
+
+def _final_counters(run_dir: Path) -> dict:
+    import json
+
+    with contextlib.suppress(OSError, ValueError):
+        devices = json.loads((run_dir / "timing.json").read_text()).get("devices", {})
+        return {k: v for d in devices.values() for k, v in d.items() if isinstance(v, int)}
+    return {}
+
+
+def _rows(path: Path) -> int:
+    with contextlib.suppress(OSError), path.open(newline="") as fh:
+        return sum(1 for _ in csv.DictReader(fh))
+    return 0
+
+
+def _ms(v: float | None) -> str:
+    if v is None:
+        return "-"
+    return "NEVER" if math.isinf(v) else f"{v:.0f} ms"
+
+
+def print_row(r: Row) -> None:
+    print(f"  {r.task:14s} {r.fault:16s} {r.corrupted!s:>9} {r.rejected!s:>8} {r.lost!s:>6}  "
+          f"{_ms(r.detect_ms):>8} {_ms(r.safe_ms):>8}  {r.logged:>3}/{r.begun:<3}  {r.outcome}",
+          flush=True)
+
+
+# -- main -------------------------------------------------------------------------------------
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--reads", type=int, default=20_000)
-    ap.add_argument("--steps", type=int, default=1000)
-    ap.add_argument("--trials", type=int, default=5)
-    ap.add_argument("--env-child", help=argparse.SUPPRESS)
-    args = ap.parse_args()
-    if args.env_child:
-        _env_child(args.env_child)
-        return
+    ap.add_argument("--tasks", default=",".join(TASKS))
+    ap.add_argument("--faults", default="all",
+                    help="comma-separated kinds (corrupt, drop, delay, disconnect, silent, or a "
+                         "device fault); default all")
+    ap.add_argument("--at", type=float, default=2.0, help="fault onset, s after first contact")
+    ap.add_argument("--run-s", type=float, default=6.0, help="steps of each run, in seconds")
+    ap.add_argument("--packets", type=int, default=5000, help="part 1: packets per robot")
+    ap.add_argument("--rates", default="0.01,0.05", help="part 1: corruption rates per byte")
+    ap.add_argument("--parts", default="1,2")
+    args = ap.parse_args(argv)
+    bad = 0
+    if "1" in args.parts.split(","):
+        bad += part1(args.packets, [float(r) for r in args.rates.split(",")])
+    if "2" in args.parts.split(","):
+        bad += part2(args)
+    return 1 if bad else 0
 
-    print("1. corrupted replies at the driver (server flips bits per reply byte)")
-    print("   rate   reads  corrupted  pass-checksum  accepted  corrupt-accepted  implausible")
-    for rate in (0.01, 0.05):
-        r = corruption_at_driver(rate, args.reads)
-        print(f"   {rate:<5.2f} {r['reads']:6d} {r['corrupted']:10d} {r['pass_checksum']:14d}"
-              f" {r['accepted']:9d} {r['corrupt_accepted']:17d} {r['stats']['implausible']:12d}")
-    print(f"2. DXL-Reacher, wall clock, 1 % corrupted bytes, {args.steps} steps")
-    r = corrupted_run(args.steps)
-    c = r["counters"]
-    print(f"   outcome: {r['outcome']}; episodes {r['episodes']}; packets ok {c.get('ok')}, "
-          f"checksum errors {c.get('checksum_errors')}, implausible {c.get('implausible')}, "
-          f"bad replies {c.get('bad_replies')}, timeouts {c.get('timeouts')}")
-    print("3. servo lost mid-run")
-    for kind in ("killed", "silent"):
-        r = servo_lost(kind)
-        zero = "n/a (port gone)" if r["zero_after_fault_s"] is None and kind == "killed" else (
-            f"{r['zero_after_fault_s'] * 1e3:.1f} ms" if r["zero_after_fault_s"] is not None
-            else "NOT SEEN")
-        print(f"   {kind:6s}: DeviceError after {r['detect_s'] * 1e3:.1f} ms, names the port: "
-              f"{r['names_port']}; zero current at the servo after {zero}")
-        print(f"           {r['message']}")
-    print(f"4. env process SIGKILLed while commanding 50 mA ({args.trials} trials)")
-    lat = env_killed(args.trials)
-    seen = [x for x in lat if x is not None]
-    text = ", ".join("missed" if x is None else f"{x * 1e3:.1f}" for x in lat)
-    print(f"   zero current at the servo after [ms]: {text}")
-    if seen:
-        print(f"   worst {max(seen) * 1e3:.1f} ms, median {np.median(seen) * 1e3:.1f} ms; "
-              f"missed {len(lat) - len(seen)}")
+
+def part1(packets: int, rates: list[float]) -> int:
+    print(f"Part 1: corruption at the driver ({packets} read-write cycles per robot and rate; "
+          "every accepted packet compared with what the device sent)")
+    print(f"  {'robot':8s} {'packets':24s} {'sent':>7} {'corrupted':>9} {'pass-check':>10} "
+          f"{'accepted':>8} {'corrupt-accepted':>16}")
+    bad = 0
+    for rate in rates:
+        print(f"  at {rate:g} flipped bits per byte:")
+        for fn in (dxl_at_driver, create2_at_driver, ur_at_driver):
+            r = fn(rate, packets)
+            print_at_driver(r)
+            bad += r.corrupt_accepted > 0
+    return bad
+
+
+def part2(args) -> int:
+    table = robots()
+    wanted = None if args.faults == "all" else set(args.faults.split(","))
+    print(f"Part 2: each task through each fault (onset {args.at:g} s after the first contact, "
+          f"{args.run_s:g} s of steps, agent=random, wall clock)")
+    print(f"  {'task':14s} {'fault':16s} {'corrupted':>9} {'rejected':>8} {'lost':>6}  "
+          f"{'detect':>8} {'safe':>8}  {'episodes':8s} outcome")
+    bad = 0
+    with tempfile.TemporaryDirectory() as tmp:
+        for task in args.tasks.split(","):
+            robot = next(r for r in table.values() if task in r.tasks)
+            for spec in (None, *LINK, *robot.device_faults):
+                kind = spec.split("=")[0] if spec else "none"
+                if wanted is not None and kind not in wanted:
+                    continue
+                fault = None if spec is None else parse_fault(f"{spec}@{args.at:g}",
+                                                              dict.fromkeys(robot.device_faults,
+                                                                            ""))
+                r = run_once(robot, task, fault, args.run_s, Path(tmp))
+                print_row(r)
+                bad += r.logged != r.begun or r.outcome.startswith("FAILED") or (
+                    r.safe_ms is not None and math.isinf(r.safe_ms))
+    print(f"runs with a lost episode, a bug or no safe command: {bad}")
+    return bad
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -191,6 +191,7 @@ class MoveJoints(ResetStep):
         self._q_idx = [dev.field_index(f"q_{j}") for j in range(6)]
         self._qd_idx = [dev.field_index(f"qd_{j}") for j in range(6)]
         self._cmd = dev.movej_command(params.q_rad, params.duration_s)
+        self._device = dev
         self._hold = dev.hold_command()
         self._rw = dev.rw_cycle
 
@@ -210,6 +211,10 @@ class MoveJoints(ResetStep):
         if err >= p.tolerance_rad:
             msg = (f"move_joints {p.device}: still {err:.4f} rad from the goal after "
                    f"{p.timeout_s:g} s")
+            blocked = getattr(self._device, "motion_blocked", None)
+            why = blocked(rt.buffer(self._dev).latest()) if blocked else None
+            if why:
+                msg += f": {why}"
             if p.on_timeout == "fail":
                 raise ResetFailed(msg)
             ctx.log.append(msg)

@@ -37,6 +37,7 @@ import numpy as np
 from taskforge.devices.base import Command, Device, DeviceParams, FieldSpec, Packet, SimDevice
 from taskforge.devices.ur import commands as uc
 from taskforge.devices.ur import kinematics as kin
+from taskforge.devices.ur import protocol as urp
 from taskforge.errors import ConfigError
 from taskforge.params import param
 from taskforge.registry import register
@@ -275,6 +276,15 @@ class UR5(Device):
 
     def movej_command(self, q: Sequence[float], t: float = 0.0) -> Command:
         return uc.movej_command(q, t)
+
+    def motion_blocked(self, packet: Packet | None) -> str | None:
+        """Why the arm does not move in ``packet``'s state (a safety stop), or None."""
+        if packet is None:
+            return None
+        mode = int(packet[self.field_index("safety_mode")])
+        if mode in (urp.SAFETY_NORMAL, urp.SAFETY_REDUCED):
+            return None
+        return f"the controller is in safety mode {mode} ({urp.SAFETY_MODES.get(mode, '?')})"
 
     def policy(self) -> uc.ProtectiveStopPolicy:
         ps = self.params.protective_stop

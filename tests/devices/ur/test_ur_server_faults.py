@@ -568,10 +568,6 @@ def test_the_wall_clock_env_stops_on_a_fatal_fault_and_the_arm_gets_stopj():
     assert server.model.still()
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "taskforge/resets/steps.py MoveJoints: a protective stop during the reset move is "
-    "reported only as 'still X rad from the goal after 10 s' (the arm ignores the movej); "
-    "the message should name the safety mode, as wait_until does"))
 def test_a_protective_stop_during_the_reset_move_is_named(monkeypatch):
     env = TimedEnv(load_task("ur_reacher_2", []), clock="sim")
     try:
