@@ -22,9 +22,26 @@ Cases (each printed with worst and median, in ms and in read-write cycles):
 3. ``agent hung``: the env process alive but not stepping. Measured from the send time of the
    last command (its timestamp in the shared channel, what the loop compares with
    ``command_timeout``) to the first safe command at the device; reported minus the configured
-   ``command_timeout`` (the task file's) as the watchdog's overshoot.
+   ``command_timeout`` (the task file's) as the watchdog's overshoot. Each trial starts a fresh
+   episode, and the DXL holds 10 mA (at 50 mA its horn reaches the position limit within the
+   timeout, where the safety filter's own 0 mA would pass for the watchdog's).
+4. ``agent killed``: the agent runs in the env process (``taskforge run`` steps the agent and the
+   env in one process; only the device loops are processes of their own), so an agent death is
+   an env death; but a learning agent's process is a heavy one (torch, stable-baselines3), whose
+   kernel teardown takes 8-25 ms before its pipes close and its children are re-parented. This
+   case is case 1 with the study's PPO agent (``agent=ppo``, its default hyper-parameters)
+   built in the env process and choosing every action (``--agent-trials`` trials).
 
-Usage: python bench/watchdogs.py [--trials 20] [--other-trials 5] [--robots dxl,ur5,create2]
+Cases 1 and 4 also print, from the orphaned loop's line on the env's stderr, how the loop saw
+the death (``lifeline``: the robust mutex of :class:`~taskforge.runtime.device_loop.LifeLine`;
+``sentinel``; ``getppid``) and kill -> seen; and the non-safe commands that reached the device
+after its first safe command (the gate's guarantee: always 0). "Non-safe after the kill" counts
+by the server's arrival time, so it includes a command the loop wrote before it could know (the
+kernel's notice takes ~0.2-0.4 ms) or one already on its way at the kill. The load (``uptime``)
+is printed at the start and the end: on a shared machine, a disturbed run should be repeated.
+
+Usage: python bench/watchdogs.py [--trials 20] [--other-trials 5] [--agent-trials 20]
+       [--robots dxl,ur5,create2] [--cases 1,2,3,4] [--without-lifeline]
 """
 
 from __future__ import annotations
@@ -60,6 +77,9 @@ ROBOTS = ("dxl", "ur5", "create2")
 DEVICE = {"dxl": "dxl", "ur5": "ur5", "create2": "create2"}
 RW = {"dxl": 0.010, "ur5": 0.008, "create2": 0.015}
 ACTION = {"dxl": [0.5], "ur5": [0.3, 0.0], "create2": [0.5, -0.5]}
+#: Case 3's held action: at 50 mA the DXL horn reaches its position limit before the timeout,
+#: and the safety filter's 0 mA there would pass for the watchdog's safe command.
+HUNG_ACTION = {**ACTION, "dxl": [0.1]}
 WHAT = {"dxl": "50 mA -> 0 mA", "ur5": "speedj -> stopj", "create2": "drive (75,-75) -> (0,0)"}
 CREATE_TASK = """
 name: Create-Watchdog-Bench
@@ -156,6 +176,11 @@ def first_safe_after(events, t: float) -> tuple[float | None, int]:
     return None, drives
 
 
+def drives_after(events, t: float | None) -> int:
+    """Non-safe commands that arrived after ``t`` (the first safe command after a death)."""
+    return 0 if t is None else sum(kind == "drive" for te, kind, _ in events if te > t)
+
+
 def last_before(events, t: float) -> str | None:
     kinds = [k for te, k, _ in events if te <= t]
     return kinds[-1] if kinds else None
@@ -198,32 +223,72 @@ def _kill(pid: int) -> None:
             os.kill(pid, signal.SIGKILL)
 
 
-def env_child(robot: str, addr: str) -> None:
-    """The env process of case 1: step the non-safe action until killed (bounded)."""
+def ppo_agent(env: TimedEnv):
+    """The study's PPO agent (stable-baselines3, torch), as ``taskforge run agent=ppo`` builds
+    it in the env process."""
+    from taskforge.params import build_params
+    from taskforge.registry import REGISTRY
+    from taskforge.run import agent_spec
+
+    cls = REGISTRY.get("agent", "ppo", "agent.type")
+    return cls(build_params(cls.Params, {}, "agent", reserved=("type",)), agent_spec(env), seed=0)
+
+
+def env_child(robot: str, addr: str, agent_kind: str = "fixed", lifeline: str = "1") -> None:
+    """The env process of cases 1 and 4: step the non-safe action (or the PPO agent's) until
+    killed (bounded). ``lifeline`` "0": without the robust-mutex life line (the ablation of
+    ``--without-lifeline``: the loops see the death by the sentinel or getppid only)."""
+    if lifeline == "0":
+        import taskforge.runtime.wall as wall
+
+        wall.LifeLine.create = staticmethod(lambda n: None)
     env = TimedEnv(make_task(robot, addr), clock="wall")
     try:
-        env.reset(seed=0)
+        agent = ppo_agent(env) if agent_kind == "ppo" else None
+        obs, info = env.reset(seed=0)
+        if agent is not None:
+            agent.reset(obs, info)
+
+        def step():
+            nonlocal obs, info
+            action = ACTION[robot] if agent is None else agent.act(obs, info)
+            obs, _, _, _, info = env.step(action)
+
         for _ in range(5):
-            env.step(ACTION[robot])
+            step()
         print("stepping", json.dumps({"pids": env.runtime.pids}), flush=True)
         end = time.monotonic() + 60.0
         while time.monotonic() < end:
-            env.step(ACTION[robot])
+            step()
     finally:
         env.close()
 
 
+def loop_report(text: str) -> tuple[str | None, float | None]:
+    """(how, monotonic time) from the orphaned loop's stderr line, or (None, None)."""
+    for line in text.splitlines():
+        if "died, seen by " in line:
+            with contextlib.suppress(ValueError, IndexError):
+                how = line.split("seen by ", 1)[1].split()[0]
+                return how, float(line.split("at monotonic ", 1)[1].split(";")[0])
+    return None, None
+
+
 # -- 1. the env process killed ------------------------------------------------------------------
-def env_killed(dev: Device, trials: int, rng: np.random.Generator) -> list[dict]:
+def env_killed(dev: Device, trials: int, rng: np.random.Generator,
+               agent_kind: str = "fixed", lifeline: bool = True) -> list[dict]:
     out = []
-    for _ in range(trials):
-        child = subprocess.Popen(
-            [sys.executable, __file__, "--env-child", dev.robot, dev.addr],
-            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-            start_new_session=True)  # fmt: skip
+    for k in range(trials):
+        err_path = dev.log.with_name(f"{dev.robot}_env_{agent_kind}_{k}.err")
+        with open(err_path, "wb") as err:
+            child = subprocess.Popen(
+                [sys.executable, __file__, "--env-child", dev.robot, dev.addr, agent_kind,
+                 str(int(lifeline))],
+                stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=err,
+                start_new_session=True)  # fmt: skip
         loops: list[int] = []
         try:
-            line = read_line(child.stdout, 60.0)
+            line = read_line(child.stdout, 120.0)
             if not line.startswith("stepping"):
                 raise RuntimeError(f"{dev.robot} env child did not start: {line!r}")
             loops = json.loads(line.split(" ", 1)[1])["pids"]
@@ -241,8 +306,13 @@ def env_killed(dev: Device, trials: int, rng: np.random.Generator) -> list[dict]
                 ev = dev.events()
                 t_safe, drives = first_safe_after(ev, t_kill)
                 tail = " ".join(f"{(te - t_kill) * 1e3:+.1f}:{k}" for te, k, _ in ev[-6:])
+            how, seen = loop_report(err_path.read_text(errors="replace"))
             out.append({"delay": None if t_safe is None else t_safe - t_kill,
                         "drives_after": drives, "before": last_before(ev, t_kill),
+                        "drives_after_safe": drives_after(ev, t_safe),
+                        "late": [te - t_kill for te, kind, _ in ev if kind == "drive"
+                                 and te > t_kill and (t_safe is None or te < t_safe)],
+                        "seen_by": how, "seen": None if seen is None else seen - t_kill,
                         "loop_exited": exited, "tail": tail})
         finally:
             with contextlib.suppress(ProcessLookupError, PermissionError):
@@ -336,10 +406,13 @@ def agent_hung(dev: Device, trials: int) -> tuple[float, list[dict]]:
     out = []
     env = TimedEnv(task, clock="wall")
     try:
-        env.reset(seed=0)
-        for _ in range(trials):
+        for k in range(trials):
+            # A fresh episode per trial: driven on for long, the DXL reaches its position limit,
+            # where its safety filter zeroes the current, and such a 0 mA would pass for the
+            # watchdog's safe command.
+            env.reset(seed=k)
             for _ in range(10):
-                env.step(ACTION[dev.robot])
+                env.step(HUNG_ACTION[dev.robot])
             t_cmd = env.runtime._channel(0).read_command()[1]  # the loop's reference
             time.sleep(timeout + 0.3)  # hung: alive, not stepping
             ev = dev.events()
@@ -362,13 +435,47 @@ def summary(values: list[float | None], rw: float) -> str:
             f" = {med / rw:5.2f} cycles" + (f"; MISSED {missed}" if missed else ""))
 
 
+def print_killed(title: str, res: list[dict], rw: float) -> None:
+    """The lines of cases 1 and 4."""
+    print(f"{title} ({len(res)} trials): kill -> first safe command at the device")
+    print(f"   {summary([r['delay'] for r in res], rw)}")
+    within = sum(r["delay"] is not None and r["delay"] <= 2 * rw for r in res)
+    print(f"   within 2 cycles: {within}/{len(res)}; non-safe commands after the kill: max "
+          f"{max(r['drives_after'] for r in res)} (in {sum(r['drives_after'] > 0 for r in res)} "
+          f"trials), after the first safe one: max {max(r['drives_after_safe'] for r in res)}; "
+          f"driving at the kill: {sum(r['before'] == 'drive' for r in res)}/{len(res)}; "
+          f"loop exited: {sum(r['loop_exited'] for r in res)}/{len(res)}")
+    means = sorted({str(r["seen_by"]) for r in res})
+    counts = ", ".join(f"{m} {sum(str(r['seen_by']) == m for r in res)}" for m in means)
+    print(f"   kill -> seen by the loop: {summary([r['seen'] for r in res], rw)} ({counts})")
+    print("   [ms] " + " ".join("miss" if r["delay"] is None else f"{r['delay'] * 1e3:.1f}"
+                              for r in res))
+    for k, r in enumerate(res):
+        if r["late"]:
+            seen = "?" if r["seen"] is None else f"{r['seen'] * 1e3:+.2f}"
+            print(f"   trial {k}: non-safe command(s) arrived at "
+                  + ", ".join(f"{x * 1e3:+.2f}" for x in r["late"])
+                  + f" ms from the kill; the loop saw the death at {seen} ms")
+        if r["tail"]:
+            print(f"   trial {k}: no safe command within 0.1 s of the loop's exit; last "
+                  f"commands at the device [ms from the kill]: {r['tail']}")
+
+
+def load() -> str:
+    """The 1, 5 and 15 minute load averages (``uptime``)."""
+    return " ".join(f"{v:.2f}" for v in os.getloadavg())
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--trials", type=int, default=20, help="trials of case 1 per robot")
     ap.add_argument("--other-trials", type=int, default=5, help="trials of cases 2 and 3")
     ap.add_argument("--robots", default=",".join(ROBOTS))
-    ap.add_argument("--cases", default="1,2,3")
-    ap.add_argument("--env-child", nargs=2, help=argparse.SUPPRESS)
+    ap.add_argument("--agent-trials", type=int, default=20, help="trials of case 4 per robot")
+    ap.add_argument("--cases", default="1,2,3,4")
+    ap.add_argument("--without-lifeline", action="store_true",
+                    help="cases 1 and 4 without the robust-mutex life line (ablation)")
+    ap.add_argument("--env-child", nargs=4, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.env_child:
         env_child(*args.env_child)
@@ -376,7 +483,10 @@ def main() -> None:
     robots = [r for r in args.robots.split(",") if r]
     cases = set(args.cases.split(","))
     rng = np.random.default_rng(0)
+    lifeline = not args.without_lifeline
+    ablated = "" if lifeline else " [WITHOUT the life line]"
     t_start = time.monotonic()
+    print(f"load average at the start: {load()} ({os.cpu_count()} cores)", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         for robot in robots:
             rw = RW[robot]
@@ -384,22 +494,12 @@ def main() -> None:
             dev = Device(robot, Path(tmp))
             try:
                 if "1" in cases:
-                    res = env_killed(dev, args.trials, rng)
-                    print(f"1. env process SIGKILLed ({len(res)} trials): kill -> first safe "
-                          f"command at the device")
-                    print(f"   {summary([r['delay'] for r in res], rw)}")
-                    within = sum(r["delay"] is not None and r["delay"] <= 2 * rw for r in res)
-                    print(f"   within 2 cycles: {within}/{len(res)}; non-safe commands after "
-                          f"the kill: max {max(r['drives_after'] for r in res)}; driving at "
-                          f"the kill: {sum(r['before'] == 'drive' for r in res)}/{len(res)}; "
-                          f"loop exited: {sum(r['loop_exited'] for r in res)}/{len(res)}")
-                    print("   [ms] " + " ".join("miss" if r["delay"] is None
-                                                else f"{r['delay'] * 1e3:.1f}" for r in res))
-                    for k, r in enumerate(res):
-                        if r["tail"]:
-                            print(f"   trial {k}: no safe command within 0.1 s of the loop's "
-                                  f"exit; last commands at the device [ms from the kill]: "
-                                  f"{r['tail']}")
+                    res = env_killed(dev, args.trials, rng, lifeline=lifeline)
+                    print_killed(f"1. env process SIGKILLed{ablated}", res, rw)
+                if "4" in cases and args.agent_trials > 0:
+                    res = env_killed(dev, args.agent_trials, rng, "ppo", lifeline)
+                    print_killed(f"4. agent killed (the env process, running the PPO agent) "
+                                 f"SIGKILLed{ablated}", res, rw)
                 if "2" in cases:
                     res = loop_killed(dev, args.other_trials)
                     print(f"2. device loop SIGKILLed ({len(res)} trials)")
@@ -428,6 +528,7 @@ def main() -> None:
                                                 else f"{r['delay'] * 1e3:.1f}" for r in res))
             finally:
                 dev.close()
+    print(f"load average at the end: {load()}")
     print(f"total {time.monotonic() - t_start:.0f} s")
 
 

@@ -16,6 +16,10 @@ Device loops (:mod:`taskforge.runtime.device_loop`) of polled devices phase-lock
 schedule, with a period that divides the action cycle, so that a packet lands just before each
 observation instant. Processes are started with the ``spawn`` method: devices must be picklable,
 and a script using this runtime needs the usual ``if __name__ == "__main__":`` guard.
+
+While the runtime runs, a daemon thread of this process holds one robust mutex per loop (the
+:class:`~taskforge.runtime.device_loop.LifeLine`, Linux): if this process dies, each loop learns it
+from the kernel at once and commands its safe state (see the device loop's module docstring).
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ from taskforge.devices.base import Command, Device
 from taskforge.errors import DeviceError
 from taskforge.runtime.base import CycleTiming, Runtime
 from taskforge.runtime.clock import monotonic, sleep_until
-from taskforge.runtime.device_loop import LoopOptions, device_process_main
+from taskforge.runtime.device_loop import LifeLine, LoopOptions, device_process_main
 from taskforge.runtime.shm import ChannelLayout, LoopState, SharedBuffer, SharedChannel
 
 __all__ = ["WallRuntime", "loop_period"]
@@ -56,6 +60,7 @@ class _Resources:
     def __init__(self) -> None:
         self.channels: list[SharedChannel] = []
         self.procs: list = []
+        self.lifeline: LifeLine | None = None
 
     def release(self) -> None:
         for ch in self.channels:
@@ -80,6 +85,9 @@ class _Resources:
                 errors.append(exc)
         self.channels.clear()
         self.procs.clear()
+        if self.lifeline is not None:  # after the joins: a live loop would take it for a death
+            self.lifeline.close()
+            self.lifeline = None
         if errors:
             raise errors[0]
 
@@ -161,11 +169,14 @@ class WallRuntime(Runtime):
                 self._res.channels.append(ch)
                 ch.set_schedule(now, period)
                 layouts.append(layout)
-            for d, ch, layout, opts in zip(self._devices, self._res.channels, layouts,
-                                           self._options, strict=True):
+            self._res.lifeline = LifeLine.create(len(self._devices))
+            for i, (d, ch, layout, opts) in enumerate(zip(self._devices, self._res.channels,
+                                                          layouts, self._options, strict=True)):
+                line = self._res.lifeline
                 p = ctx.Process(
                     target=device_process_main,
-                    args=(d, ch.name, layout, os.getpid(), opts),
+                    args=(d, ch.name, layout, os.getpid(), opts,
+                          None if line is None else (line.path, i)),
                     name=f"taskforge-loop-{d.name}",
                     daemon=True,  # also stopped (SIGTERM -> safe state) if the interpreter exits
                 )

@@ -223,7 +223,8 @@ def test_server_killed_mid_run_raises_naming_the_port(tmp_path):
             pids, shm = env.runtime.pids, env.runtime.channel_names
             for _ in range(50):
                 env.step([HOLD])
-            assert abs(read_log(log)[-1][1]) > 0  # the servo was being driven (or braked)
+            # the servo was being driven (at its angle limit the filter then holds it at 0 mA)
+            assert any(abs(ma) > 0 for _, ma in read_log(log))
             proc.send_signal(signal.SIGKILL)
             killed = monotonic()
             proc.wait(5.0)
