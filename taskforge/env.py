@@ -280,7 +280,8 @@ def make_runtime(task: Task, clock: str, *, seed: int, stack: contextlib.ExitSta
 
 
 def check_transports(task: Task, clock: str) -> None:
-    """Refuse a real transport on the simulated clock (it would silently simulate instead)."""
+    """Refuse a real transport, or wire faults, on the simulated clock (it would silently
+    simulate instead)."""
     if clock != "sim":
         return
     for name, dev in task.devices.items():
@@ -288,3 +289,8 @@ def check_transports(task: Task, clock: str) -> None:
             raise ConfigError(f"task.devices.{name}.transport",
                               "'sim' on the simulated clock (add clock=wall to use a real port)",
                               dev.transport)
+        faults = getattr(getattr(dev.params, "sim", None), "faults", ())
+        if faults:
+            raise ConfigError(f"task.devices.{name}.sim.faults",
+                              "no faults on the simulated clock (they act on the protocol "
+                              "server's wire: add clock=wall)", list(faults))

@@ -25,12 +25,13 @@ from __future__ import annotations
 
 import abc
 import contextlib
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
 
 import numpy as np
 
+from taskforge.errors import ConfigError
 from taskforge.params import param
 
 Packet = tuple  # (t, field values...)
@@ -99,6 +100,19 @@ class Driver(abc.ABC):
             self.send_safe()
         finally:
             self.close()
+
+
+def check_fault_specs(specs: Sequence[str], device_faults: Mapping[str, str], path: str) -> None:
+    """Each of ``specs`` must parse in the ``--fault`` grammar of :mod:`taskforge.devices.faults`
+    with these device faults; ConfigError at ``path[i]`` otherwise."""
+    from taskforge.devices.faults import parse_fault
+
+    for i, text in enumerate(specs):
+        try:
+            parse_fault(str(text), device_faults)
+        except ValueError as exc:
+            raise ConfigError(f"{path}[{i}]", "a fault such as 'corrupt=0.01@2' or 'silent@5'",
+                              text, hint=str(exc)) from None
 
 
 class Device(abc.ABC):

@@ -33,7 +33,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from taskforge.devices.base import Command, Device, DeviceParams, FieldSpec, Packet, SimDevice
+from taskforge.devices.base import (
+    Command,
+    Device,
+    DeviceParams,
+    FieldSpec,
+    Packet,
+    SimDevice,
+    check_fault_specs,
+)
 from taskforge.devices.create2 import protocol as oi
 from taskforge.errors import ConfigError
 from taskforge.params import param
@@ -124,6 +132,9 @@ class Create2SimParams:
     """Light-bump sensors (0 L .. 5 R) that read 0, as on the study's robot with two dead ones."""
     corrupt_rate: float = param(0.0, ge=0.0, le=1.0)
     """Protocol server only: probability per streamed byte of a flipped bit."""
+    faults: tuple[str, ...] = param(())
+    """Protocol server only (``clock=wall`` with ``transport: sim``): faults to inject, in the
+    ``--fault`` grammar of :mod:`taskforge.devices.faults`, e.g. ``[corrupt=0.01@2, silent@5]``."""
 
 
 @dataclass(frozen=True)
@@ -192,6 +203,9 @@ class Create2(Device):
         if len(set(p.sim.dead_sensors)) != len(p.sim.dead_sensors):
             raise ConfigError(f"{path}.sim.dead_sensors", "distinct sensor indices 0..5",
                               list(p.sim.dead_sensors))
+        from taskforge.devices.create2.server import DEVICE_FAULTS
+
+        check_fault_specs(p.sim.faults, DEVICE_FAULTS, f"{path}.sim.faults")
 
     def _streamed(self) -> tuple[int, ...]:
         return oi.redundant(STREAM_IDS)[0] if self.params.redundant_stream else STREAM_IDS
@@ -257,6 +271,8 @@ class Create2(Device):
                 "--corrupt-rate", repr(s.corrupt_rate)]
         if s.dead_sensors:
             args += ["--dead-sensors", ",".join(map(str, s.dead_sensors))]
+        for spec in s.faults:
+            args += ["--fault", spec]
         with serve_subprocess(args) as (path, _proc):
             params = dataclasses.replace(self.params, transport=SERIAL_PREFIX + path,
                                          boot_wait_s=0.0)

@@ -24,7 +24,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from taskforge.devices.base import Command, Device, DeviceParams, FieldSpec, Packet, SimDevice
+from taskforge.devices.base import (
+    Command,
+    Device,
+    DeviceParams,
+    FieldSpec,
+    Packet,
+    SimDevice,
+    check_fault_specs,
+)
 from taskforge.devices.dxl import units
 from taskforge.errors import ConfigError
 from taskforge.params import param
@@ -59,6 +67,9 @@ class DxlSimParams:
     """Protocol server only: probability per reply byte of a flipped bit."""
     drop_rate: float = param(0.0, ge=0.0, le=1.0)
     """Protocol server only: probability per reply byte of dropping it."""
+    faults: tuple[str, ...] = param(())
+    """Protocol server only (``clock=wall`` with ``transport: sim``): faults to inject, in the
+    ``--fault`` grammar of :mod:`taskforge.devices.faults`, e.g. ``[corrupt=0.01@2, silent@5]``."""
 
 
 @dataclass(frozen=True)
@@ -133,6 +144,9 @@ class DxlMX64(Device):
         lo, hi = self.params.limits.angle_deg
         if not lo < hi:
             raise ConfigError(f"{path}.limits.angle_deg", "[low, high] with low < high", [lo, hi])
+        from taskforge.devices.dxl.server import DEVICE_FAULTS
+
+        check_fault_specs(self.params.sim.faults, DEVICE_FAULTS, f"{path}.sim.faults")
         if self.params.status_timeout >= self.params.rw_cycle:
             raise ConfigError(f"{path}.status_timeout",
                               f"a timeout shorter than the read-write cycle ({self.rw_cycle} s)",
@@ -207,6 +221,8 @@ class DxlMX64(Device):
         args = ["--id", str(self.params.id), "--position-deg", repr(s.position_deg),
                 "--ambient-c", repr(s.ambient_c), "--corrupt-rate", repr(s.corrupt_rate),
                 "--drop-rate", repr(s.drop_rate)]
+        for spec in s.faults:
+            args += ["--fault", spec]
         with serve_subprocess(args) as (path, _proc):
             params = dataclasses.replace(self.params, transport=SERIAL_PREFIX + path)
             yield DxlMX64(params, name=self.name)

@@ -34,7 +34,15 @@ from typing import Literal
 
 import numpy as np
 
-from taskforge.devices.base import Command, Device, DeviceParams, FieldSpec, Packet, SimDevice
+from taskforge.devices.base import (
+    Command,
+    Device,
+    DeviceParams,
+    FieldSpec,
+    Packet,
+    SimDevice,
+    check_fault_specs,
+)
 from taskforge.devices.ur import commands as uc
 from taskforge.devices.ur import kinematics as kin
 from taskforge.devices.ur import protocol as urp
@@ -102,6 +110,9 @@ class UR5SimParams:
     stats_file: str | None = param(None)
     """Protocol server only: write its counters and per-slot command counts here (JSON) when
     it stops (the timing benchmark counts commands per 8 ms slot from it)."""
+    faults: tuple[str, ...] = param(())
+    """Protocol server only (``clock=wall`` with ``transport: sim``): faults to inject, in the
+    ``--fault`` grammar of :mod:`taskforge.devices.faults`, e.g. ``[corrupt=0.01@2, silent@5]``."""
 
 
 @dataclass(frozen=True)
@@ -209,7 +220,10 @@ class UR5(Device):
         return f"{TCP_PREFIX}{p.host}:{p.port}" if p.host else str(p.transport)
 
     def validate(self, path: str) -> None:
+        from taskforge.devices.ur.server import DEVICE_FAULTS
+
         p, lim = self.params, self.params.limits
+        check_fault_specs(p.sim.faults, DEVICE_FAULTS, f"{path}.sim.faults")
         if p.host is not None:
             if p.transport != "sim":
                 raise ConfigError(f"{path}.host", "either host or transport, not both", p.host)
@@ -498,6 +512,8 @@ class UR5(Device):
                 "--q0", ",".join(repr(v) for v in s.q0_rad)]
         if s.stats_file:
             args += ["--stats", s.stats_file]
+        for spec in s.faults:
+            args += ["--fault", spec]
         with serve_subprocess(args) as (ports, _proc):
             params = dataclasses.replace(self.params, transport="sim", host="127.0.0.1",
                                          port=ports[0], dashboard_port=ports[1])
