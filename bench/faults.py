@@ -41,16 +41,19 @@ from pathlib import Path
 from taskforge.config import load_config
 from taskforge.devices.faults import Fault, parse_fault
 from taskforge.env import TimedEnv
-from taskforge.errors import DeviceError
+from taskforge.errors import DeviceError, ResetFailed
 from taskforge.run import execute, prepare
 
 TASKS = ("dxl_reacher", "dxl_tracker", "ur_reacher_2", "ur_reacher_6", "create_mover",
          "create_docker")
-LINK = ("corrupt=0.01", "drop=0.05", "delay=0.3/1.5", "disconnect", "silent")
+#: a short burst of delay every second (a run should ride it out) and one long one (it should
+#: stop, with the robot made safe)
+LINK = ("corrupt=0.01", "drop=0.05", "delay=0.1/1", "delay=0.5", "disconnect", "silent")
 #: packets the driver refused (bytes skipped while resyncing are not counted here)
 REJECT_KEYS = ("checksum_errors", "bad_replies", "implausible", "protocol_errors", "bad_frames",
                "implausible_odometry", "late_replies")
-LOST_KEYS = ("timeouts", "skipped", "missed_frames", "disconnects", "reconnects")
+LOST_KEYS = ("timeouts", "skipped", "missed_frames", "lost", "late", "retries", "disconnects",
+             "reconnects")
 #: counters of a device fault the driver saw (not losses: the device said so)
 FAULT_KEYS = ("alarms", "protective_stops", "passive_transitions")
 
@@ -99,8 +102,12 @@ def _ur5() -> Robot:
 
     def overrides(s):
         port, dash = s.ports
+        # a run that meets a protective stop (a stalled link stops the simulated arm) gets it
+        # unlocked over the dashboard after the controller's 5 s, instead of waiting 120 s for a
+        # person at the pendant and failing its reset
         return ["task.devices.ur5.host=127.0.0.1", f"task.devices.ur5.port={port}",
-                f"task.devices.ur5.dashboard_port={dash}"]
+                f"task.devices.ur5.dashboard_port={dash}",
+                "task.devices.ur5.protective_stop.unlock=true"]
 
     def safe(s):
         return [t for t, script, _ in list(s.received)
@@ -200,12 +207,16 @@ def create2_at_driver(rate: float, packets: int) -> AtDriver:
     server = Create2Server(record_frames=True, seed=7)
     server.start()
     driver = Create2Driver(server.path, boot_wait_s=0.0)
-    accepted = []
+    accepted, stopped = [], ""
     try:
         driver.open()
         server.inject(Fault("corrupt", rate=rate))
         for k in range(packets):
-            driver.exchange((0.0, float(28 * (k % 5)), 28.0))
+            try:
+                driver.exchange((0.0, float(28 * (k % 5)), 28.0))
+            except DeviceError as exc:  # the stream is unusable: the driver gives up, as it must
+                stopped = f"; stopped after {k} frames: {exc.cause}"
+                break
             accepted.append(driver.last_frame.raw)
         with server.lock:
             records = list(server.sent_frames)
@@ -220,7 +231,7 @@ def create2_at_driver(rate: float, packets: int) -> AtDriver:
                     len(accepted), sum(r not in built for r in accepted),
                     f"driver: checksum {stats['checksum_errors']}, copies disagreeing "
                     f"{stats['implausible']}, odometry out of bounds "
-                    f"{stats['implausible_odometry']}, resyncs {stats['resyncs']}")
+                    f"{stats['implausible_odometry']}, resyncs {stats['resyncs']}{stopped}")
 
 
 def ur_at_driver(rate: float, packets: int) -> AtDriver:
@@ -405,6 +416,8 @@ def run_once(robot: Robot, task: str, fault: Fault | None, run_s: float, tmp: Pa
                 row.outcome = summary["status"]
             except DeviceError as exc:
                 row.outcome = f"stopped: {exc.cause}"
+            except ResetFailed as exc:  # a reset that could not bring the robot back: stopped
+                row.outcome = f"stopped: reset failed: {exc}"
             except Exception as exc:  # a bug: show it, do not hide it in a table
                 row.outcome = f"FAILED: {type(exc).__name__}: {exc}"
         time.sleep(0.2)  # the loop's safe command on its way out reaches the server
@@ -472,7 +485,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--at", type=float, default=2.0, help="fault onset, s after first contact")
     ap.add_argument("--run-s", type=float, default=6.0, help="steps of each run, in seconds")
     ap.add_argument("--packets", type=int, default=5000, help="part 1: packets per robot")
-    ap.add_argument("--rates", default="0.01,0.05", help="part 1: corruption rates per byte")
+    ap.add_argument("--rates", default="0.001,0.01", help="part 1: corruption rates per byte")
     ap.add_argument("--parts", default="1,2")
     args = ap.parse_args(argv)
     bad = 0

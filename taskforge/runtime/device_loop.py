@@ -276,6 +276,12 @@ class LifeLine:
         for i in locked:
             lib.pthread_mutex_unlock(self._mutex(i))
 
+    def unlink(self) -> None:
+        """Remove the file's name once every loop has mapped it (the mutexes live on in the
+        mappings); the file is gone then even if every process dies. Idempotent."""
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.path)
+
     def close(self) -> None:
         """Unlock (the loops are stopped by now: nobody takes that for a death), unmap, unlink.
         Idempotent."""
@@ -293,10 +299,10 @@ class LifeLine:
     # -- the loop's side --------------------------------------------------------------------
     @staticmethod
     def attach(path: str, slot: int) -> int | None:
-        """In the loop process, as early as possible: map the file, unlink it (so that it is
-        gone once every process that knew it is), and return the address of mutex ``slot``;
-        None if it cannot be used. The mapping is kept for the process's life (a waiter may be
-        inside the mutex while the process exits)."""
+        """In the loop process, as early as possible: map the file and return the address of
+        mutex ``slot``; None if it cannot be used. The file is shared by every loop of the
+        runtime: the environment unlinks it once they all run (:meth:`unlink`). The mapping is
+        kept for the process's life (a waiter may be inside the mutex while the process exits)."""
         if _pthread() is None:
             return None
         try:
@@ -309,8 +315,6 @@ class LifeLine:
             return None
         finally:
             os.close(fd)
-            with contextlib.suppress(OSError):
-                os.unlink(path)
         buf = (ctypes.c_char * len(mm)).from_buffer(mm)
         _KEEP.extend((mm, buf))
         if not 0 <= slot < len(mm) // _MUTEX_BYTES:
@@ -355,6 +359,7 @@ class ParentWatch:
         self._on_death = on_death
         self._lifeline = lifeline
         self._mutex: int | None = None
+        self._warned = False
         self._stop = threading.Event()
         self._fired = threading.Lock()
         self.cause: str | None = None
@@ -362,9 +367,15 @@ class ParentWatch:
         self._threads: list[threading.Thread] = []
 
     def prepare(self) -> None:
-        """Map the life line (and unlink its file) now; call at the loop's start."""
+        """Map the life line now; call at the loop's start (before it reports running: the
+        environment then unlinks the file)."""
         if self._lifeline is not None and self._mutex is None:
             self._mutex = LifeLine.attach(*self._lifeline)
+            if self._mutex is None and not self._warned:
+                self._warned = True
+                print(f"taskforge device loop: the life line {self._lifeline[0]} (slot "
+                      f"{self._lifeline[1]}) cannot be used: the parent's death is seen later, "
+                      "by its sentinel", file=sys.stderr)
 
     def start(self) -> None:
         """Start the watching threads (after the driver is open: they may command it)."""

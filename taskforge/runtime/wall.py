@@ -184,6 +184,8 @@ class WallRuntime(Runtime):
                 self._res.procs.append(p)
             self._buffers = [SharedBuffer(ch) for ch in self._res.channels]
             self._wait_running()
+            if self._res.lifeline is not None:  # every loop has mapped it by now
+                self._res.lifeline.unlink()
         except BaseException:
             self.close()
             raise

@@ -220,7 +220,7 @@ def test_the_life_line_tells_a_death_from_a_close(end):
         result: list = []
         mutex = LifeLine.attach(path, 0)
         assert mutex is not None
-        assert not os.path.exists(path)  # mapped, then unlinked
+        os.unlink(path)  # what the env process does once its loops run: the mapping lives on
         waiter = threading.Thread(
             target=lambda: result.append((LifeLine.wait_death(mutex, stop), monotonic())))
         waiter.start()
@@ -251,7 +251,9 @@ def test_the_life_line_waiter_stops_on_request():
     try:
         mutex = LifeLine.attach(line.path, 0)
         assert mutex is not None
-        assert LifeLine.attach(line.path, 0) is None  # unlinked by the first attach
+        assert LifeLine.attach(line.path, 0) is not None  # every loop of the runtime maps it
+        line.unlink()
+        assert LifeLine.attach(line.path, 0) is None  # then the name is gone
         stop.set()
         assert LifeLine.wait_death(mutex, stop) is False
     finally:

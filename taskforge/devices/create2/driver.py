@@ -301,11 +301,10 @@ class Create2Driver(Driver):
         """Drive Direct (0, 0) at once from another thread (the device loop's parent watcher,
         holding the gate's lock) while ``exchange`` may be reading in the loop's thread: the
         serial link is full duplex. Never raises; True if written."""
-        ser = self._serial
-        if ser is None:
-            return False
+        if self._serial is None or (self.gate is not None and self.gate.torn):
+            return False  # not open, or a write was cut short: the robot would misread this
         try:
-            ser.write(oi.drive_direct(0, 0))
+            self._write(oi.drive_direct(0, 0))  # through the gate: a partial write marks it torn
         except Exception:
             return False
         return True

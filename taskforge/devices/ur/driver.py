@@ -406,8 +406,10 @@ class UR5Driver(Driver):
         """stopj at once from another thread (the device loop's parent watcher, holding the
         gate's lock) while ``exchange`` may be waiting for a message in the loop's thread: TCP
         is full duplex, and the lock keeps the line whole. Never raises; True if sent."""
+        if self.gate is not None and self.gate.torn:
+            return False  # the line is mid-write: a stopj now would be glued to its fragment
         try:
-            self._send_line(self._stop_line)
+            self._send(self._stop_line)  # through the gate: a partial write marks it torn
         except (OSError, ValueError):
             return False
         return self._sock is not None
@@ -492,6 +494,8 @@ class UR5Driver(Driver):
             self.stats["protective_stops"] = self._monitor.total_stops
         if self._monitor.total_stops != before:
             self._writer.forget()
+        if unlock and self.gate is not None and self.gate.closed:
+            unlock = False  # the env process is gone: nothing may release a protective stop
         if unlock:
             self.stats["unlock_requests"] += 1
             if not self._unlock():
@@ -583,6 +587,9 @@ class UR5Driver(Driver):
     # -- recovery -----------------------------------------------------------------------------
     def _reconnect(self, why: str) -> None:
         self.stats["disconnects"] += 1
+        # stopj on the old connection first: a controller that stopped sending may still read
+        # (measured: the stopj came 0.5 s later, after the retry delay, on the new connection)
+        self.send_safe()
         self._close_socket()
         last = why
         for attempt in range(self.retries):
