@@ -377,6 +377,11 @@ class _Episode:
     steps: int  #: total steps of the run so far, this episode's included
     ep_return: float = 0.0
     ep_len: int = 0
+    saved: int = -1  #: total steps at the last checkpoint (-1: the segment's start)
+
+    def __post_init__(self) -> None:
+        if self.saved < 0:
+            self.saved = self.steps
 
 
 def _on_device_error(run: _Run, env: TimedEnv, fh, writer, ep: _Episode,
@@ -385,6 +390,8 @@ def _on_device_error(run: _Run, env: TimedEnv, fh, writer, ep: _Episode,
     ...``), and a checkpoint keeps everything learnt, so that ``resume=`` after the repair
     continues from here. The original error is re-raised by the caller, whatever happens here."""
     c = run.c
+    if not ep.ep_len and ep.steps == ep.saved:
+        return  # nothing since the last checkpoint (e.g. the first reset failed): keep it
     try:
         if ep.ep_len:
             c.steps, c.episodes = ep.steps, c.episodes + 1
@@ -439,6 +446,7 @@ def _episodes(run: _Run, env: TimedEnv, agent: Agent, stop: _StopFlag, bar, fh, 
             _sync(fh)
             _fold_clock(run, env)
             run.checkpoint()
+            ep.saved = steps
             next_ckpt = (steps // p.checkpoint_every + 1) * p.checkpoint_every
             if final:
                 break

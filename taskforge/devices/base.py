@@ -102,10 +102,17 @@ class Driver(abc.ABC):
             self.close()
 
 
-def check_fault_specs(specs: Sequence[str], device_faults: Mapping[str, str], path: str) -> None:
+def check_fault_specs(specs: Sequence[str], device_faults: Mapping[str, str], path: str,
+                      *, is_sim: bool = True) -> None:
     """Each of ``specs`` must parse in the ``--fault`` grammar of :mod:`taskforge.devices.faults`
-    with these device faults; ConfigError at ``path[i]`` otherwise."""
+    with these device faults; ConfigError at ``path[i]`` otherwise. With a real transport
+    (``is_sim`` false) there must be none: only the simulator's server injects them, and a run
+    on the real robot would look as if it survived them."""
     from taskforge.devices.faults import parse_fault
+
+    if specs and not is_sim:
+        raise ConfigError(path, "no faults with a real transport (the simulator's protocol "
+                          "server injects them; leave transport at 'sim')", list(specs))
 
     for i, text in enumerate(specs):
         try:

@@ -168,6 +168,7 @@ class FaultInjector:
         self._t0: float | None = None
         self._lock = threading.Lock()
         self._fired: set[int] = set()  # indices of faults whose start was recorded
+        self._pending: list[tuple[Fault, float]] = []  # added before arming: (fault, onset)
         self._silent = False
         for key in ("corrupted_bytes", "corrupted_messages", "dropped_messages",
                     "delayed_messages"):
@@ -183,15 +184,23 @@ class FaultInjector:
         with self._lock:
             if self._t0 is None:
                 self._t0 = monotonic() if now is None else now
+                # faults added before any client spoke keep their own onset
+                self.faults = (*self.faults, *(
+                    Fault(f.kind, max(0.0, at - self._t0), f.rate, f.length_s, f.every_s)
+                    for f, at in self._pending))
+                self._pending = []
 
     def add(self, fault: Fault, *, now: float | None = None) -> None:
-        """Add a fault while serving; its ``at_s`` counts from now (arming if needed)."""
+        """Add a fault while serving; its ``at_s`` counts from now (before the first client's
+        contact too: it then begins at that absolute time, or at the contact if later)."""
         known = {**LINK_FAULTS, **self.device_faults}
         if fault.kind not in known:
             raise ValueError(f"unknown fault {fault.kind!r} (known: {', '.join(known)})")
         now = monotonic() if now is None else now
-        self.arm(now)
         with self._lock:
+            if self._t0 is None:  # not armed yet: the constructor's faults keep their clock
+                self._pending.append((fault, now + fault.at_s))
+                return
             shifted = Fault(fault.kind, now - self._t0 + fault.at_s, fault.rate, fault.length_s,
                             fault.every_s)
             self.faults = (*self.faults, shifted)

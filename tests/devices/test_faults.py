@@ -154,8 +154,9 @@ def test_one_shot_faults_fire_once_in_start_order():
 
 def test_a_fault_added_while_serving_counts_from_the_call():
     inj = FaultInjector([], DEVICE)
-    inj.add(Fault("overheat", 0.5), now=50.0)  # arms the clock too
-    assert inj.armed
+    inj.add(Fault("overheat", 0.5), now=50.0)  # before any client: kept for the arming
+    assert not inj.armed and inj.due(51.0) == []
+    inj.arm(50.0)
     assert inj.due(50.4) == []
     assert inj.due(50.5) == ["overheat"]
     inj.add(Fault("silent"), now=60.0)

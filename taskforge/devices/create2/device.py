@@ -205,7 +205,7 @@ class Create2(Device):
                               list(p.sim.dead_sensors))
         from taskforge.devices.create2.server import DEVICE_FAULTS
 
-        check_fault_specs(p.sim.faults, DEVICE_FAULTS, f"{path}.sim.faults")
+        check_fault_specs(p.sim.faults, DEVICE_FAULTS, f"{path}.sim.faults", is_sim=self.is_sim)
 
     def _streamed(self) -> tuple[int, ...]:
         return oi.redundant(STREAM_IDS)[0] if self.params.redundant_stream else STREAM_IDS

@@ -157,6 +157,7 @@ class Create2Driver(Driver):
         self._last_valid = 0.0  # monotonic time of the newest valid frame
         self._last_byte = 0.0  # monotonic time of the newest byte
         self._restreamed: float | None = None  # when this stall's re-request went out
+        self._bad_stopped = False  # the wheels were stopped in this stretch of bad frames
 
     def __getstate__(self) -> dict[str, Any]:
         # A copy never shares the open port: it must open() its own.
@@ -330,6 +331,7 @@ class Create2Driver(Driver):
             self.stats["missed_frames"] += _missed(now - self._last_valid, len(frames))
             self.rx_time = self._last_valid = now
             self._restreamed = None
+            self._bad_stopped = False
             self.stats["skipped"] += len(frames) - 1
             frame = self._note_frames(frames)
             actions = self._planner.plan(_finite(command), frame.values["oi_mode"])
@@ -366,6 +368,9 @@ class Create2Driver(Driver):
                     frames += self._plausible(reader.feed(data))
                     if not frames and now >= deadline:
                         return frames  # bytes, but none of them a valid frame
+                    if (not frames and restream and not self._bad_stopped
+                            and now - self._last_valid >= _RESTREAM_AT * silence):
+                        self._stop_blind()
                 elif frames or now >= min(deadline, self._last_byte + silence):
                     return frames
                 elif (restream and self._restreamed is None
@@ -373,6 +378,14 @@ class Create2Driver(Driver):
                     self._restream(now)
         finally:
             self._mirror_reader()
+
+    def _stop_blind(self) -> None:
+        """Bytes arrive but no valid frame (a bad line, a wrong baud): stop the wheels once per
+        bad stretch, since no command goes out without a frame and the Open Interface has no
+        watchdog of its own (found by a review: it drove on blind for ``bad_stream_s``)."""
+        self._bad_stopped = True
+        self._write(oi.drive_direct(0, 0))  # through the gate
+        self.stats["commands"] += 1
 
     def _restream(self, now: float) -> None:
         """The stream stalled (no byte for half of ``silence_s``): stop the wheels, since no

@@ -281,8 +281,10 @@ class Create2Server(PtyServer):
         are still received, executed and logged. An alias of ``inject(Fault("silent"))``,
         in effect at once."""
         with self.lock:
-            self.inject(Fault("silent"))
-            self._apply_due(monotonic())
+            now = monotonic()
+            self.faults.arm(now)  # at once, client or not
+            self.faults.add(Fault("silent"), now=now)
+            self._apply_due(now)
 
     def inject(self, fault: Fault) -> None:
         """Add ``fault`` while serving; its ``at_s`` counts from this call (see
@@ -348,6 +350,9 @@ class Create2Server(PtyServer):
             with self.lock:
                 if data:
                     self.faults.arm(now)  # the first contact of a client
+                    self._apply_due(now)  # a fault due now acts on these commands' replies
+                    if self.disconnected:
+                        return False
                     for command in self._reader.feed(data):
                         self._on_command(command, now)
                 self._apply_due(now)
@@ -642,7 +647,7 @@ def main(argv: list[str] | None = None) -> int:
 
     serve_until_stopped(server.start, stop, duration=args.duration,
                         exit_with_parent=args.exit_with_parent,
-                        failed=lambda: server.error is not None)
+                        failed=lambda: server.error is not None or server.disconnected)
     s = server.stats()
     print(f"{PROG}: stopped after {s['frames']} frames, {s['commands']} commands, "
           f"{s['replies']} replies", file=sys.stderr)

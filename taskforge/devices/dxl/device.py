@@ -146,7 +146,8 @@ class DxlMX64(Device):
             raise ConfigError(f"{path}.limits.angle_deg", "[low, high] with low < high", [lo, hi])
         from taskforge.devices.dxl.server import DEVICE_FAULTS
 
-        check_fault_specs(self.params.sim.faults, DEVICE_FAULTS, f"{path}.sim.faults")
+        check_fault_specs(self.params.sim.faults, DEVICE_FAULTS, f"{path}.sim.faults",
+                          is_sim=self.is_sim)
         if self.params.status_timeout >= self.params.rw_cycle:
             raise ConfigError(f"{path}.status_timeout",
                               f"a timeout shorter than the read-write cycle ({self.rw_cycle} s)",

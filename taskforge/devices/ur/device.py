@@ -223,7 +223,7 @@ class UR5(Device):
         from taskforge.devices.ur.server import DEVICE_FAULTS
 
         p, lim = self.params, self.params.limits
-        check_fault_specs(p.sim.faults, DEVICE_FAULTS, f"{path}.sim.faults")
+        check_fault_specs(p.sim.faults, DEVICE_FAULTS, f"{path}.sim.faults", is_sim=self.is_sim)
         if p.host is not None:
             if p.transport != "sim":
                 raise ConfigError(f"{path}.host", "either host or transport, not both", p.host)

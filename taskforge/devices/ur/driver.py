@@ -94,8 +94,6 @@ class ConsistencyBounds:
     """Largest speed of the tool point between two messages."""
     slack_m: float = 2e-3
     """The tool point's distance from the flange (a rigid TCP offset) may change this much."""
-    scaling_step: float = 0.05
-    """A larger change of the speed scaling in one step must be confirmed by the next message."""
     period_tolerance: float = 0.02
     """A time step is a whole number of stream periods within this fraction of a period."""
     max_gap_s: float = 1.0
@@ -188,17 +186,16 @@ def _tool_problem(prev: urp.RTState, state: urp.RTState, dt: float,
 
 
 def change(prev: urp.RTState, state: urp.RTState, b: ConsistencyBounds) -> str | None:
-    """A discrete change from ``prev`` (safety or robot mode, digital inputs, a jump of the
-    speed scaling): a single flipped bit can turn one valid mode into another (3 and 2, 7 and
-    5), so a change counts only once the next message confirms it."""
+    """A discrete change from ``prev`` (safety or robot mode, digital inputs): a single flipped
+    bit can turn one valid mode into another (3 and 2, 7 and 5), so a change counts only once the
+    next message confirms it. The speed scaling is continuous (a real controller ramps it fast on
+    a stop), so it is not held here: its range is checked with the message's plausibility."""
     if state.safety_mode != prev.safety_mode:
         return f"safety mode {prev.safety_mode} -> {state.safety_mode}"
     if state.robot_mode != prev.robot_mode:
         return f"robot mode {prev.robot_mode} -> {state.robot_mode}"
     if state.digital_inputs != prev.digital_inputs:
         return f"digital inputs {prev.digital_inputs:#x} -> {state.digital_inputs:#x}"
-    if abs(state.speed_scaling - prev.speed_scaling) > b.scaling_step:
-        return f"speed scaling {prev.speed_scaling:.4g} -> {state.speed_scaling:.4g}"
     return None
 
 
