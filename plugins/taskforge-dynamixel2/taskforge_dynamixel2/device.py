@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from taskforge.devices.base import Command, Device, DeviceParams, FieldSpec, Packet, SimDevice
-from taskforge.devices.dxl.device import DxlSimParams
+from taskforge.devices.dxl.params import DxlSimParams
 from taskforge.errors import ConfigError
 from taskforge.params import param
 
@@ -166,6 +166,9 @@ class DxlX(Device):
         t = p.transport
         if t != "sim" and not (t.startswith(SERIAL_PREFIX) and len(t) > len(SERIAL_PREFIX)):
             raise ConfigError(f"{path}.transport", "'sim' or 'serial://<port>'", t)
+        if p.sim.faults:  # taskforge's shared sim params carry them; this server has none yet
+            raise ConfigError(f"{path}.sim.faults", "none (the dxl_x protocol server does not "
+                              "inject faults)", list(p.sim.faults))
         if p.model not in ct.MODELS:
             known = ", ".join(f"{m.number} ({m.name})" for m in ct.MODELS.values())
             raise ConfigError(f"{path}.model", f"a known model number: {known}", p.model)

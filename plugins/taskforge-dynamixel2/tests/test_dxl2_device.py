@@ -163,3 +163,9 @@ def test_sim_overheats_reports_the_alert_and_the_filter_stops():
     assert fields[6] == float(ct.HW_OVERHEATING) and fields[5] == 128.0  # alert bit
     assert sim.firmware.shutdown_latched and not sim.firmware.model.torque_enabled
     assert dev.filter((90.0,), (0.0, *fields)) == (0.0,)
+
+
+def test_faults_in_the_shared_sim_params_are_refused_not_ignored():
+    with pytest.raises(ConfigError) as err:
+        device(sim={"faults": ["silent@1"]})
+    assert err.value.path == "dxl.sim.faults"

@@ -34,6 +34,7 @@ from taskforge.devices.base import (
     check_fault_specs,
 )
 from taskforge.devices.dxl import units
+from taskforge.devices.dxl.params import DxlSimParams
 from taskforge.errors import ConfigError
 from taskforge.params import param
 from taskforge.registry import register
@@ -55,21 +56,6 @@ class DxlLimits:
     brake_decel_rad_s2: float | None = param(None, gt=0.0, unit="rad/s^2")
     """Deceleration the horn reaches when braking with ``current_ma``; default a conservative
     0.1 rad/s^2 per mA (the MX-64 model without load reaches ~0.15). Set it for your load."""
-
-
-@dataclass(frozen=True)
-class DxlSimParams:
-    position_deg: float = param(0.0, ge=-180.0, le=180.0, unit="deg")
-    """Initial horn position of the simulator."""
-    ambient_c: float = param(25.0, ge=-20.0, le=60.0, unit="C")
-    """Ambient (and initial) temperature of the simulator."""
-    corrupt_rate: float = param(0.0, ge=0.0, le=1.0)
-    """Protocol server only: probability per reply byte of a flipped bit."""
-    drop_rate: float = param(0.0, ge=0.0, le=1.0)
-    """Protocol server only: probability per reply byte of dropping it."""
-    faults: tuple[str, ...] = param(())
-    """Protocol server only (``clock=wall`` with ``transport: sim``): faults to inject, in the
-    ``--fault`` grammar of :mod:`taskforge.devices.faults`, e.g. ``[corrupt=0.01@2, silent@5]``."""
 
 
 @dataclass(frozen=True)

@@ -430,3 +430,13 @@ def test_zero_dt_is_a_no_op_and_negative_dt_rejected() -> None:
     assert state(model) == before
     with pytest.raises(ValueError):
         model.step(100.0, -0.01)
+
+
+def test_the_sim_params_import_registers_nothing():
+    """A plugin builds on DxlSimParams without registering dxl_mx64 (a fresh interpreter)."""
+    import subprocess
+    import sys
+
+    code = ("import taskforge.devices.dxl.params, sys; "
+            "sys.exit('taskforge.devices.dxl.device' in sys.modules)")
+    assert subprocess.run([sys.executable, "-c", code], timeout=60).returncode == 0
