@@ -108,7 +108,9 @@ What the task contract checks (:class:`TaskContract`)
 Everything here is bounded in time, and the servers, drivers and envs the checks start are
 stopped before they return. Importing this module does not import pytest (only the mixins'
 skips do). The kit lives in :mod:`taskforge.testing.device` and
-:mod:`taskforge.testing.task`; everything public is re-exported here.
+:mod:`taskforge.testing.task`; everything public is re-exported here. For fuzzing a frame
+parser with hypothesis, :func:`taskforge.testing.fuzz.mutate_pieces` damages a stream of encoded
+packets the way a bad line does (taskforge's own codecs and the example plugin's use it).
 """
 
 from taskforge.testing._common import TIME_LIMIT

@@ -18,6 +18,7 @@ import itertools
 
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from taskforge.testing.fuzz import mutate_pieces
 
 from taskforge_dynamixel2 import protocol as p2
 
@@ -78,41 +79,12 @@ def test_random_bytes_any_chunking_every_byte_accounted(data, cuts, kind):
 
 
 # -- 2. mutated streams -------------------------------------------------------------------------
-MUTATIONS = ["flip", "replace", "insert", "delete", "dup_byte", "truncate", "noise", "dup_packet"]
-
-
 @st.composite
 def mutated_streams(draw, kind: str):
     originals = draw(st.lists(STATUS if kind == "status" else INSTRUCTION, min_size=1,
                               max_size=5))
     pieces = [[_encode(kind, p), p] for p in originals]
-    for _ in range(draw(st.integers(1, 4))):
-        how = draw(st.sampled_from(MUTATIONS))
-        i = draw(st.integers(0, len(pieces) - 1))
-        data = bytearray(pieces[i][0])
-        if how == "noise":
-            pieces.insert(i, [draw(RICH)[:40], None])
-            continue
-        if how == "dup_packet":
-            pieces.insert(i, list(pieces[i]))
-            continue
-        if not data:
-            continue
-        at = draw(st.integers(0, len(data) - 1))
-        if how == "flip":
-            data[at] ^= 1 << draw(st.integers(0, 7))
-        elif how == "replace":
-            data[at] = draw(st.integers(0, 255))
-        elif how == "insert":
-            data.insert(at, draw(st.integers(0, 255)))
-        elif how == "delete":
-            del data[at]
-        elif how == "dup_byte":
-            data.insert(at, data[at])
-        else:
-            del data[at:]
-        if bytes(data) != pieces[i][0]:
-            pieces[i] = [bytes(data), None]
+    mutate_pieces(draw, pieces, RICH)
     return pieces, originals
 
 

@@ -32,6 +32,7 @@ from hypothesis import strategies as st
 
 from taskforge.devices.create2 import protocol as oi
 from taskforge.errors import ProtocolError
+from taskforge.testing.fuzz import mutate_pieces
 
 FUZZ = settings(max_examples=120, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
@@ -143,9 +144,6 @@ def test_command_reader_accounts_for_every_byte(data, cuts):
 
 
 # -- 2. mutated streams -------------------------------------------------------------------------
-MUTATIONS = ["flip", "replace", "insert", "delete", "dup_byte", "truncate", "noise", "dup_frame"]
-
-
 @st.composite
 def mutated_streams(draw):
     """``(ids, redundant, pieces)``: pieces are ``[bytes, intact frame bytes or None]``."""
@@ -155,33 +153,7 @@ def mutated_streams(draw):
     frames = [oi.encode_frame(streamed, draw(values_for(ids)))
               for _ in range(draw(st.integers(1, 5)))]
     pieces = [[f, f] for f in frames]
-    for _ in range(draw(st.integers(1, 4))):
-        how = draw(st.sampled_from(MUTATIONS))
-        i = draw(st.integers(0, len(pieces) - 1))
-        data = bytearray(pieces[i][0])
-        if how == "noise":
-            pieces.insert(i, [draw(RICH.map(lambda b: b[:40])), None])
-            continue
-        if how == "dup_frame":
-            pieces.insert(i, list(pieces[i]))
-            continue
-        if not data:
-            continue
-        at = draw(st.integers(0, len(data) - 1))
-        if how == "flip":
-            data[at] ^= 1 << draw(st.integers(0, 7))
-        elif how == "replace":
-            data[at] = draw(st.integers(0, 255))
-        elif how == "insert":
-            data.insert(at, draw(st.integers(0, 255)))
-        elif how == "delete":
-            del data[at]
-        elif how == "dup_byte":
-            data.insert(at, data[at])
-        else:
-            del data[at:]
-        if bytes(data) != pieces[i][0]:
-            pieces[i] = [bytes(data), None]
+    mutate_pieces(draw, pieces, RICH)
     return ids, redundant, pieces, frames
 
 

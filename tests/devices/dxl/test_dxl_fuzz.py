@@ -28,6 +28,7 @@ from hypothesis import strategies as st
 from taskforge.devices.dxl import protocol as p1
 from taskforge.devices.dxl.firmware import InstructionFramer, checksum_ok
 from taskforge.errors import ProtocolError
+from taskforge.testing.fuzz import mutate_pieces
 
 FUZZ = settings(max_examples=150, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
@@ -136,42 +137,13 @@ STATUS = st.builds(p1.StatusPacket, st.integers(0, p1.MAX_ID), st.integers(0, 0x
                    st.binary(max_size=40))
 INSTRUCTION = st.builds(p1.InstructionPacket, st.integers(0, p1.MAX_ID) | st.just(0xFE),
                         st.integers(0, 0xFF), st.binary(max_size=40))
-MUTATIONS = ["flip", "replace", "insert", "delete", "dup_byte", "truncate", "noise", "dup_packet"]
-
-
 @st.composite
 def mutated_streams(draw, kind: str):
     """``(pieces, originals)``: pieces are ``[bytes, packet or None]``; packet is kept only while
     the piece holds that packet's frame intact."""
     originals = draw(st.lists(STATUS if kind == "status" else INSTRUCTION, min_size=1, max_size=6))
     pieces = [[_encode(kind, p), p] for p in originals]
-    for _ in range(draw(st.integers(1, 4))):
-        how = draw(st.sampled_from(MUTATIONS))
-        i = draw(st.integers(0, len(pieces) - 1))
-        data = bytearray(pieces[i][0])
-        at = draw(st.integers(0, max(0, len(data) - 1)))
-        if how == "noise":
-            pieces.insert(i, [draw(RICH.map(lambda b: b[:30])), None])
-            continue
-        if how == "dup_packet":
-            pieces.insert(i, list(pieces[i]))
-            continue
-        if not data:
-            continue
-        if how == "flip":
-            data[at] ^= draw(st.integers(1, 255))
-        elif how == "replace":
-            data[at] = draw(st.integers(0, 255))
-        elif how == "insert":
-            data.insert(at, draw(st.integers(0, 255)))
-        elif how == "delete":
-            del data[at]
-        elif how == "dup_byte":
-            data.insert(at, data[at])
-        else:
-            del data[at:]
-        if bytes(data) != pieces[i][0]:
-            pieces[i] = [bytes(data), None]
+    mutate_pieces(draw, pieces, RICH, max_noise=30)
     return pieces, originals
 
 
