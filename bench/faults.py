@@ -30,6 +30,8 @@ import argparse
 import contextlib
 import csv
 import math
+import os
+import signal
 import sys
 import tempfile
 import threading
@@ -410,16 +412,25 @@ def run_once(robot: Robot, task: str, fault: Fault | None, run_s: float, tmp: Pa
                      *robot.overrides(server)]
         prep = prepare(load_config(overrides))
         run_dir = tmp / f"{task}-{label}".replace("/", "_").replace("@", "_")
+        # a fault can make every reset slow (a lifted Create 2 never docks): bound the run's
+        # wall time with the Ctrl-C a user would press (the run ends its episode and saves)
+        limit = threading.Timer(3 * run_s + 30.0, os.kill, (os.getpid(), signal.SIGINT))
+        limit.daemon = True
         with Probe().watching() as probe:
+            limit.start()
             try:
                 summary = execute(prep, run_dir)
                 row.outcome = summary["status"]
+                if summary["status"] == "interrupted":
+                    row.outcome += f" (the benchmark's limit of {3 * run_s + 30.0:g} s)"
             except DeviceError as exc:
                 row.outcome = f"stopped: {exc.cause}"
             except ResetFailed as exc:  # a reset that could not bring the robot back: stopped
                 row.outcome = f"stopped: reset failed: {exc}"
             except Exception as exc:  # a bug: show it, do not hide it in a table
                 row.outcome = f"FAILED: {type(exc).__name__}: {exc}"
+            finally:
+                limit.cancel()
         time.sleep(0.2)  # the loop's safe command on its way out reaches the server
         onset = min((t for t, _ in server.faults.events), default=None)
         counts = server.faults.counts
