@@ -235,13 +235,6 @@ def test_ur_stream_check_confirms_a_mode_change_on_the_next_message_even_after_a
     assert check.inconsistent == 0
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "UR StreamCheck._advance: when a message is accepted through the candidate (a mode "
-    "change confirmed, or the reference was the odd one out), the step is measured from the "
-    "candidate but _seen still counts the candidate itself (and whatever came since the "
-    "reference), so a message lost right after a held change is not counted in "
-    "stats['lost'] (here 0 instead of 1): the fault benchmark undercounts drops near mode "
-    "changes and corruptions."))
 def test_ur_stream_check_counts_a_message_lost_after_a_held_change():
     from taskforge.devices.ur.driver import StreamCheck
 

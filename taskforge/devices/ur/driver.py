@@ -230,10 +230,12 @@ class StreamCheck:
         self._candidate: urp.RTState | None = None
         self._held = False  # the candidate is a change waiting for confirmation
         self._seen = 0  # messages received and not accepted since the reference
+        self._cand_seen = 0  # of those, the ones received after the candidate
 
     def refused(self, n: int = 1) -> None:
         """``n`` messages were received but refused before :meth:`accept` (implausible)."""
         self._seen += n
+        self._cand_seen += n
 
     def accept(self, state: urp.RTState) -> str | None:
         """None if ``state`` is accepted (it becomes the reference), else why it is not."""
@@ -242,6 +244,7 @@ class StreamCheck:
         if why is not None:
             self.inconsistent += 1
             self._seen += 1
+            self._cand_seen += 1
             return why
         ref = self._ref
         if ref is None:
@@ -255,10 +258,10 @@ class StreamCheck:
         cand = self._candidate
         if cand is not None and self._follows(cand, state)[0] is None:
             self._candidate = None  # confirmed (a change), or the reference was the odd one
-            self._advance(cand, state)
+            self._advance(cand, state, self._cand_seen)
             return None
         self._drop_candidate()
-        self._candidate, self._held = state, held
+        self._candidate, self._held, self._cand_seen = state, held, 0
         self._seen += 1
         if not held:
             self.inconsistent += 1
@@ -278,12 +281,15 @@ class StreamCheck:
             self.inconsistent += 1  # a change the next message did not confirm
         self._candidate, self._held = None, False
 
-    def _advance(self, prev: urp.RTState, state: urp.RTState) -> None:
+    def _advance(self, prev: urp.RTState, state: urp.RTState, seen: int | None = None) -> None:
+        """``state`` accepted after ``prev`` (the reference, or the candidate with the
+        ``seen`` messages received after it): count the stream periods lost between them."""
         dt = state.time - prev.time
         self._learn(dt)
         if self.period is not None:
-            self.lost += max(0, round(dt / self.period) - 1 - self._seen)
-        self._ref, self._seen = state, 0
+            between = self._seen if seen is None else seen
+            self.lost += max(0, round(dt / self.period) - 1 - between)
+        self._ref, self._seen, self._cand_seen = state, 0, 0
 
     def _learn(self, dt: float) -> None:
         if dt > 0.1:  # not a stream period
