@@ -203,7 +203,23 @@ class DxlDriver(Driver):
         if self._serial is not None:
             if self._checker is not None:
                 self._checker.wrote_goal_torque(0)
+            if self._late_possible or self._unacked:  # a reply may still be on the bus
+                self._quiet(self._settle)
             self._quiet(lambda: self._write_field("goal_torque", 0))
+
+    def _settle(self) -> None:
+        """Let the half-duplex bus go quiet before a write that may follow a lost or
+        unacknowledged reply (writing into a reply still being sent would garble both): drop
+        input until none comes for ``LATE_GRACE_S``, for at most one status timeout."""
+        ser = self._require_open()
+        deadline = time.monotonic() + self.timeout_s
+        while time.monotonic() < deadline:
+            if not ser.in_waiting:
+                time.sleep(LATE_GRACE_S)
+                if not ser.in_waiting:
+                    break
+            self._resync()
+        self._unacked = self._late_possible = False
 
     # -- the read-write cycle -----------------------------------------------------------------
     def exchange(self, command: Command) -> tuple[float, ...] | None:

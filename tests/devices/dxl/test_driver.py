@@ -372,3 +372,33 @@ def test_send_safe_never_raises(servo, make_driver):
 def test_exchange_before_open_raises_device_error(servo):
     with pytest.raises(DeviceError, match="not open"):
         DxlDriver(servo.path, dxl_id=SERVO_ID).exchange((0.0,))
+
+
+def test_the_safe_write_waits_for_a_late_reply_to_end_before_it_writes(monkeypatch):
+    """After a lost reply, a late one may still be on the half-duplex bus: send_safe lets the
+    line go quiet (dropping the late bytes) before it writes goal torque 0 (found by a review)."""
+    from taskforge.devices.dxl.driver import DxlDriver
+
+    class Port:
+        def __init__(self):
+            self.pending = [6, 0, 0]  # a late reply in the buffer, then a quiet line
+            self.writes = []
+
+        @property
+        def in_waiting(self):
+            return self.pending[0] if self.pending else 0
+
+        def reset_input_buffer(self):
+            self.pending.pop(0)
+
+        def write(self, data):
+            assert not self.in_waiting, "wrote while a reply was on the line"
+            self.writes.append(bytes(data))
+
+    driver = DxlDriver("/dev/null", dxl_id=1)
+    driver._serial = port = Port()
+    driver.status_return_level = 1  # WRITEs are not acknowledged: no reply to read
+    driver._late_possible = True
+    driver.send_safe()
+    assert len(port.writes) == 1 and driver.stats["discarded_bytes"] == 6
+    assert not driver._late_possible
