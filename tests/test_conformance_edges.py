@@ -3,7 +3,7 @@ review, with the example plugin's ``dxl_x``; skipped where the plugin is not ins
 
 Each test builds a deliberately broken variant of the plugin's ``dxl_x`` and expects the kit to
 raise AssertionError. Broken device types are registered under test-only names and removed
-again; servers are the kit's own (stopped by it). The strict xfail is a known gap of the kit.
+again; servers are the kit's own (stopped by it).
 """
 
 from __future__ import annotations
@@ -114,16 +114,24 @@ class SwappedDxlX(DxlX):
             yield type(self)(served.params, name=served.name)
 
 
-@pytest.mark.xfail(strict=True, reason="the wall checks (testing/device.py:448-476) only check "
-                   "count, finiteness and declared bounds of the driver's packets; they never "
-                   "compare them with the simulator's packet at the same state, so a driver "
-                   "whose fields are out of order (or in other units, within the bounds) passes")
-def test_wall_lifecycle_fails_a_driver_whose_fields_are_out_of_order(register):
+def test_the_wall_checks_fail_a_driver_whose_fields_are_out_of_order(register):
+    """Its fields stay within their bounds; compared with the simulator's at rest they do not
+    (check_wall_matches_sim, which the review's finding added)."""
     contract = _plugin_contract()
     register("dxl_x_review_swapped", SwappedDxlX)
-    with pytest.raises(AssertionError):
-        testing.check_wall_lifecycle("dxl_x_review_swapped", contract.DEVICE_CONFIG,
-                                     cycles=5, timeout=5.0)
+    testing.check_wall_lifecycle("dxl_x_review_swapped", contract.DEVICE_CONFIG, cycles=5,
+                                 timeout=5.0)  # the bounds alone let it pass
+    with pytest.raises(AssertionError, match=r"field position_rad reads 0 rad .* -1\.308\d* in "
+                                             r"the simulator"):
+        testing.check_wall_matches_sim("dxl_x_review_swapped", contract.DEVICE_CONFIG,
+                                       timeout=5.0)
+
+
+def test_the_simulator_comparison_names_an_unknown_unmatched_field():
+    contract = _plugin_contract()
+    with pytest.raises(AssertionError, match="unmatched_fields names no packet field"):
+        testing.check_wall_matches_sim("dxl_x", contract.DEVICE_CONFIG,
+                                       unmatched_fields=("clock",))
 
 
 # -- counters the runtime cannot carry ------------------------------------------------------------

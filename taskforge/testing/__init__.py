@@ -128,6 +128,7 @@ from taskforge.testing.device import (
     check_device_sim,
     check_wall_dead_transport,
     check_wall_lifecycle,
+    check_wall_matches_sim,
     check_wall_safe_command_on_close,
     make_device,
 )
@@ -161,6 +162,7 @@ __all__ = [
     "check_task_random_steps",
     "check_wall_dead_transport",
     "check_wall_lifecycle",
+    "check_wall_matches_sim",
     "check_wall_safe_command_on_close",
     "make_device",
 ]

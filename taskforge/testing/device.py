@@ -564,6 +564,61 @@ def check_wall_lifecycle(device_type: str, config: Mapping[str, Any] | None = No
         _check_spawned(served, device_type, cycles, timeout)
 
 
+def check_wall_matches_sim(device_type: str, config: Mapping[str, Any] | None = None, *,
+                           unmatched_fields: Iterable[str] = (), tolerance: float = 0.02,
+                           seed: int = 0, cycles: int = 10, timeout: float = 10.0) -> None:
+    """The driver's packets mean what the simulator's mean (clause 5): at rest under the hold
+    command, each field the real driver reads through ``Device.serve()`` (the median of
+    ``cycles`` packets) equals the in-process simulator's at its initial state, within
+    ``tolerance`` of the field's declared span. This catches fields out of order or in other
+    units, which the bounds alone let pass. ``unmatched_fields`` are fields that differ by
+    nature between the two (a clock, a noisy sensor)."""
+    device = _wall_device(device_type, config)
+    specs = type(device).packet_fields
+    skip = set(unmatched_fields)
+    unknown = skip - {f.name for f in specs}
+    if unknown:
+        _fail(f"{device_type}: unmatched_fields names no packet field: {sorted(unknown)}")
+    expected = _sim_at_rest(device, seed, device_type)
+    owner = f"{device_type} through serve()"
+    with _serve(device, device_type) as served:
+        loop_device = _served_copy(device, served, device_type)
+        driver = loop_device.make_driver()
+        try:
+            _open(driver, owner, timeout)
+            packets = _cycles(loop_device, driver, None, 10 * cycles, owner, timeout,
+                              until=lambda got: len(got) >= cycles)
+        finally:
+            with contextlib.suppress(Exception):
+                _bounded(f"{owner}: driver.close()", driver.close, timeout=timeout)
+    if len(packets) < cycles:
+        _fail(f"{owner}: only {len(packets)} packets to compare with the simulator's")
+    for k, spec in enumerate(specs):
+        if spec.name in skip:
+            continue
+        got = float(np.median([p[k + 1] for p in packets]))
+        want = float(expected[k])
+        span = spec.high - spec.low
+        tol = tolerance * (span if math.isfinite(span) and span > 0 else max(1.0, abs(want)))
+        if not abs(got - want) <= tol:
+            _fail(f"{owner}: field {spec.name} reads {got:.6g} {spec.unit} through the driver, "
+                  f"{want:.6g} in the simulator at the same state (tolerance {tol:.3g}): fields "
+                  f"out of order or in other units? (list fields that differ by nature, a "
+                  f"clock or a noisy sensor, in unmatched_fields)")
+
+
+def _sim_at_rest(device: Any, seed: int, device_type: str) -> tuple:
+    sim = device.make_sim(np.random.default_rng(seed))
+    try:
+        fields = sim.sense()
+    except NotImplementedError:
+        fields = sim.step(tuple(device.hold_command()), 0.0)
+    if len(fields) != len(type(device).packet_fields):
+        _fail(f"{device_type}: the simulator gave {len(fields)} fields, the device declares "
+              f"{len(type(device).packet_fields)}")
+    return tuple(fields)
+
+
 def _spawned_probe(device: Any, cycles: int, conn: Any) -> None:
     """Body of the spawn-ed process of :func:`_check_spawned` (module level: importable)."""
     try:
@@ -826,7 +881,7 @@ def check_device(device_type: str, config: Mapping[str, Any] | None = None, *, w
                  serve_observed: ServeObserved | None = None,
                  ignored_fields: Callable[[Command], Iterable[str]] | None = None,
                  seed: int = 0, commands: int = 300, timeout: float = 10.0,
-                 time_limit: float = TIME_LIMIT) -> None:
+                 time_limit: float = TIME_LIMIT, unmatched_fields: Iterable[str] = ()) -> None:
     """Run the whole device contract (see the module docstring); AssertionError on the first
     failure. ``wall=False`` skips the protocol-server checks (which start a ``spawn``-ed
     process: a script calling this needs the ``if __name__ == "__main__":`` guard, as any
@@ -842,6 +897,8 @@ def check_device(device_type: str, config: Mapping[str, Any] | None = None, *, w
     check_codec_round_trips(codec_round_trips, owner=device_type, seed=seed)
     if wall:
         check_wall_lifecycle(device_type, config, timeout=timeout)
+        check_wall_matches_sim(device_type, config, unmatched_fields=unmatched_fields,
+                               seed=seed, timeout=timeout)
         check_wall_dead_transport(device_type, config, timeout=timeout)
         if serve_observed is not None:
             check_wall_safe_command_on_close(device_type, config, serve_observed, seed=seed,
@@ -860,6 +917,8 @@ class DeviceContract:
     ``commands``     random commands the filter gets (default 300)
     ``timeout``      bound of every driver call and of the dead-transport detection, s (10)
     ``time_limit``   bound of the simulator and filter checks, s (120)
+    ``unmatched_fields``  packet fields that differ by nature between the driver's packets and
+                     the simulator's at rest (a clock, a noisy sensor); the others must match
 
     Hooks (override in the subclass):
 
@@ -875,6 +934,7 @@ class DeviceContract:
     commands: ClassVar[int] = 300
     timeout: ClassVar[float] = 10.0
     time_limit: ClassVar[float] = TIME_LIMIT
+    unmatched_fields: ClassVar[tuple[str, ...]] = ()
 
     # -- hooks ----------------------------------------------------------------------------------
     def codec_round_trips(self) -> Iterable[RoundTrip | tuple]:
@@ -930,6 +990,12 @@ class DeviceContract:
     def test_wall_lifecycle(self) -> None:
         self._wall_or_skip()
         check_wall_lifecycle(self.device_type, self._config(), timeout=self.timeout)
+
+    def test_wall_matches_simulator(self) -> None:
+        self._wall_or_skip()
+        check_wall_matches_sim(self.device_type, self._config(),
+                               unmatched_fields=self.unmatched_fields, seed=self.seed,
+                               timeout=self.timeout)
 
     def test_wall_dead_transport(self) -> None:
         self._wall_or_skip()
