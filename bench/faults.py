@@ -246,10 +246,10 @@ def ur_at_driver(rate: float, packets: int) -> AtDriver:
     from taskforge.devices.ur import protocol as urp
     from taskforge.devices.ur.device import PACKET_FIELDS, packet_from_state
     from taskforge.devices.ur.driver import ConsistencyBounds, StreamCheck
-    from taskforge.devices.ur.server import UR5Server
+    from taskforge.devices.ur.server import moving_arm_stream
     from taskforge.errors import ProtocolError
 
-    stream = _ur_stream(UR5Server(q0=(1.5, -2.0, 1.4, -0.7, 1.6, 1.0)), packets)
+    stream = moving_arm_stream(packets)
     injector = FaultInjector([Fault("corrupt", rate=rate)], seed=11)
     injector.arm(0.0)
     framer, check = urp.MessageFramer(), StreamCheck(ConsistencyBounds())
@@ -287,28 +287,6 @@ def ur_at_driver(rate: float, packets: int) -> AtDriver:
 
 #: what a UR5 reading can be off by and still be the same reading (encoder: about 1e-5 rad)
 _UR_RESOLUTION = {"rad": 1e-4, "rad/s": 1e-3, "m": 1e-4, "s": 1e-4}
-
-
-def _ur_stream(server, n: int) -> list[bytes]:
-    """``n`` real-time messages of a moving arm (speedj, movej, servoj and stopj phases)."""
-    from taskforge.devices.ur import protocol as urp
-
-    m, period, out = server.model, 0.008, []
-    for k in range(n):
-        phase, first = (k // 150) % 4, k % 150 == 0
-        if phase == 0:
-            m.execute(urp.Script("speedj", (0.3 * math.sin(k / 20), -0.2, 0.25, 0.1, -0.3, 0.4),
-                                 a=1.4, t=period))
-        elif phase == 1 and first:
-            m.execute(urp.Script("movej", tuple(q + 0.2 for q in m.q), a=1.4, v=1.05))
-        elif phase == 2:
-            m.execute(urp.Script("servoj", tuple(q + 0.002 * math.cos(k / 7) for q in m.q),
-                                 a=1.4, v=1.05, t=period))
-        elif phase == 3 and first:
-            m.execute(urp.Script("stopj", None, a=3.0))
-        m.step(period)
-        out.append(urp.encode_message(server._state(), 1060))
-    return out
 
 
 def print_at_driver(r: AtDriver) -> None:

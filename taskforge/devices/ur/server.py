@@ -561,6 +561,30 @@ def _corrupt(msg: bytes, kind: str) -> bytes:
     return bytes(buf)
 
 
+def moving_arm_stream(n: int, q0: Sequence[float] = (1.5, -2.0, 1.4, -0.7, 1.6, 1.0), *,
+                      layout: int = 1060, period: float = 0.008) -> list[bytes]:
+    """``n`` real-time messages of the controller model driving the arm through speedj, movej,
+    servoj and stopj phases (150 messages each), as this server would stream them: a reference
+    stream for detection benchmarks and tests (offline, no sockets)."""
+    server = UR5Server(q0=q0, layout=layout, period=period)
+    m, out = server.model, []
+    for k in range(n):
+        phase, first = (k // 150) % 4, k % 150 == 0
+        if phase == 0:
+            m.execute(urp.Script("speedj", (0.3 * math.sin(k / 20), -0.2, 0.25, 0.1, -0.3, 0.4),
+                                 a=1.4, t=period))
+        elif phase == 1 and first:
+            m.execute(urp.Script("movej", tuple(q + 0.2 for q in m.q), a=1.4, v=1.05))
+        elif phase == 2:
+            m.execute(urp.Script("servoj", tuple(q + 0.002 * math.cos(k / 7) for q in m.q),
+                                 a=1.4, v=1.05, t=period))
+        elif phase == 3 and first:
+            m.execute(urp.Script("stopj", None, a=3.0))
+        m.step(period)
+        out.append(urp.encode_message(server._state(), layout))
+    return out
+
+
 # -- CLI ------------------------------------------------------------------------------------
 def _parser() -> argparse.ArgumentParser:
     ap = OneLineParser(prog=PROG, description=(

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import math
 import os
 import re
 import socket
@@ -34,7 +33,14 @@ from taskforge.devices.ur.device import (
     packet_from_state,
 )
 from taskforge.devices.ur.driver import STAT_KEYS, ConsistencyBounds, StreamCheck, UR5Driver
-from taskforge.devices.ur.server import DEVICE_FAULTS, PROG, UR5Server, main, serve_subprocess
+from taskforge.devices.ur.server import (
+    DEVICE_FAULTS,
+    PROG,
+    UR5Server,
+    main,
+    moving_arm_stream,
+    serve_subprocess,
+)
 from taskforge.env import TimedEnv
 from taskforge.errors import DeviceError, ProtocolError, ResetFailed
 from taskforge.resets import steps
@@ -420,24 +426,7 @@ def test_the_old_hooks_still_work_beside_the_new_faults(serve, make_driver):
 # -- detection, measured offline on a recorded stream -------------------------------------------
 def _clean_stream(n: int) -> list[bytes]:
     """``n`` messages of a moving arm: speedj, movej, servoj and stopj phases."""
-    server = UR5Server(q0=Q0)
-    m = server.model
-    out = []
-    for k in range(n):
-        phase, first = (k // 150) % 4, k % 150 == 0
-        if phase == 0:
-            m.execute(urp.Script("speedj", (0.3 * math.sin(k / 20), -0.2, 0.25, 0.1, -0.3, 0.4),
-                                 a=1.4, t=PERIOD))
-        elif phase == 1 and first:
-            m.execute(urp.Script("movej", tuple(q + 0.2 for q in m.q), a=1.4, v=1.05))
-        elif phase == 2:
-            m.execute(urp.Script("servoj", tuple(q + 0.002 * math.cos(k / 7) for q in m.q),
-                                 a=1.4, v=1.05, t=PERIOD))
-        elif phase == 3 and first:
-            m.execute(urp.Script("stopj", None, a=3.0))
-        m.step(PERIOD)
-        out.append(urp.encode_message(server._state(), 1060))
-    return out
+    return moving_arm_stream(n, Q0, period=PERIOD)
 
 
 def _through_the_driver_checks(stream: list[bytes], rate: float, seed: int) -> dict:
