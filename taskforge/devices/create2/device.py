@@ -182,6 +182,7 @@ class Create2(Device):
     def __init__(self, params: Create2Params, *, name: str):
         super().__init__(params, name=name)
         self._vmax = float(params.limits.speed_mm_s)
+        self._vmax_int = math.floor(self._vmax)
         self._seek_ok = self._vmax >= SEEK_DOCK_WHEEL_MM_S
         self._drop = (self.field_index("wheel_drop_right"), self.field_index("wheel_drop_left"))
 
@@ -242,9 +243,9 @@ class Create2(Device):
             # its routine turns the wheels at up to SEEK_DOCK_WHEEL_MM_S: refused under a lower
             # limit (found by bench/envelope.py: Create-Mover's 150 mm/s)
             return (SEEK_DOCK, 0.0, 0.0) if self._seek_ok else STOP
-        v = self._vmax
-        right = float(round(max(-v, min(v, right))))
-        left = float(round(max(-v, min(v, left))))
+        v = self._vmax_int  # whole mm/s: a fractional limit (150.6) never rounds up past it
+        right = float(max(-v, min(v, round(right))))
+        left = float(max(-v, min(v, round(left))))
         return (mode, right, left)
 
     def make_sim(self, rng: np.random.Generator) -> SimDevice:

@@ -5,13 +5,14 @@ velocity_rad_s, current_ma, load, voltage_v, temperature_c, error (the status er
 Command field: goal_current_ma.
 
 Safety filter (every read-write cycle, on both clocks, before the command reaches the servo):
-the current is clamped to ``limits.current_ma``; above ``limits.temperature_c`` the current is
-zero; inside ``limits.angle_deg``, a horn moving toward a limit faster than it can stop a tick
-before it (stopping distance ``v^2 / (2 brake_decel)`` plus one cycle of travel) is braked with
-the full current, and a command pushing toward a limit is zeroed when the horn, pushed for the
-coming cycle, could not stop a tick before it; outside, the command pushes back inside (with at
-least ``push_back_ma``, and the full current while the horn still moves away), toward the nearer
-limit around the circle, so a position that wrapped past +-180 deg is pushed back the short way.
+the current is clamped to ``limits.current_ma``; above ``limits.temperature_c`` the command is
+zero current (the horn is still braked before a limit); inside ``limits.angle_deg``, a horn
+moving toward a limit faster than it can stop a tick before it (stopping distance ``v^2 / (2
+brake_decel)`` plus one cycle of travel) is braked with the full current, and a command pushing
+toward a limit is zeroed when the horn, pushed for the coming cycle, could not stop a tick
+before it; outside, the command pushes back inside (with at least ``push_back_ma``, and the full
+current while the horn still moves away), toward the nearer limit around the circle, so a
+position that wrapped past +-180 deg is pushed back the short way.
 """
 
 from __future__ import annotations
@@ -79,14 +80,14 @@ class DxlParams(DeviceParams):
 
 _SPEED_MAX = 1023 * units.RAD_S_PER_SPEED_UNIT
 _TICK_RAD = 2.0 * math.pi / units.TICK_MAX  # one Present Position tick
+_ACCEL_PER_MA = 0.125  # rad/s^2 per mA: the MX-64 model's Kt / J (0.122), rounded up
 
 
-def _pushed_reach(u: float, two_a: float, rw: float) -> float:
+def _pushed_reach(u: float, two_a: float, rw: float, a: float) -> float:
     """How far toward a limit a horn at speed ``u`` toward it (negative: away) travels when a
-    command pushes it that way at the braking figure's acceleration for one cycle, then it
-    brakes (the braking deceleration also bounds what the same current can accelerate)."""
+    command pushes it that way at acceleration ``a`` for one cycle, then it brakes at
+    ``two_a / 2``."""
     u = u if u > 0.0 else 0.0
-    a = 0.5 * two_a
     u1 = u + a * rw
     return u * rw + 0.5 * a * rw * rw + u1 * u1 / two_a
 
@@ -121,6 +122,9 @@ class DxlMX64(Device):
         self._full_circle = self._hi - self._lo >= 2 * math.pi - 1e-9
         decel = lim.brake_decel_rad_s2 or 0.1 * lim.current_ma
         self._two_a = 2.0 * decel
+        # what the full current can accelerate the unloaded horn by (Kt / J of the MX-64 model,
+        # 0.122 rad/s^2 per mA): the push a command may give before the next packet
+        self._push_accel = max(decel, _ACCEL_PER_MA * lim.current_ma)
         self._rw_s = params.rw_cycle
 
     def validate(self, path: str) -> None:
@@ -158,8 +162,8 @@ class DxlMX64(Device):
         imax = self._imax
         i = imax if i > imax else (-imax if i < -imax else i)
         if packet is not None:
-            if packet[6] > self._tmax:
-                return (0.0,)
+            if packet[6] > self._tmax:  # too hot: zero current, but still braked before a limit
+                i, push = 0.0, 0.0  # (a hot horn coasting at speed went on through it)
             if not self._full_circle:
                 i = self._guard_angle(i, packet[1], packet[2], push)
         return (i,)
@@ -178,9 +182,10 @@ class DxlMX64(Device):
                 return -imax
             # a command toward a limit accelerates the horn for a whole cycle before the next
             # packet can brake it: refuse it when the horn could not stop inside after that
-            if i < 0.0 and pos - _pushed_reach(-vel, two_a, rw) <= lo_in:
+            a_push = self._push_accel
+            if i < 0.0 and pos - _pushed_reach(-vel, two_a, rw, a_push) <= lo_in:
                 return 0.0
-            if i > 0.0 and pos + _pushed_reach(vel, two_a, rw) >= hi_in:
+            if i > 0.0 and pos + _pushed_reach(vel, two_a, rw, a_push) >= hi_in:
                 return 0.0
             return i
         # outside: back toward the nearer limit around the circle

@@ -421,7 +421,7 @@ class UR5(Device):
             end.append(e)
         if reverses and not self._turns_inside(q, v, v1, self._rw_s):
             return False
-        return self.box_inside(self.flange(rest)) and self.box_inside(self.flange(end))
+        return self._path_inside(q, v, v1, end, rest)
 
     def _turns_inside(self, q, v, v1, rw: float) -> bool:
         """A joint that reverses within the cycle: its turning point must be inside too."""
@@ -456,13 +456,28 @@ class UR5(Device):
         h = 0.5 * rw
         end = [qj + (w + w1) * h for qj, w, w1 in zip(q, v, v1)]
         rest = [e + w1 * k for e, w1 in zip(end, v1)]
-        if not self.joints_inside(rest) or not self.box_inside(self.flange(rest)):
+        if not self.joints_inside(rest):
             return False
-        # where the next packet finds the flange: off the straight line to the stopping point
-        # when the command turns the arm around next to a wall (found by bench/envelope.py)
-        if rw and not self.box_inside(self.flange(end)):
+        if not (self._path_inside(q, v, v1, end, rest) if rw else
+                self.box_inside(self.flange(rest))):
             return False
         return self._turns_inside(q, v, v1, rw)
+
+    #: fractions of the braking travel where the flange is checked between the cycle's end and
+    #: the stopping point (with the speed falling linearly, after 1/4 and 1/2 of the braking time)
+    _BRAKE_SAMPLES = (0.4375, 0.75)
+
+    def _path_inside(self, q, v, v1, end, rest) -> bool:
+        """The flange inside the box along the joint path: halfway through the coming cycle, at
+        its end, on the way to the stopping point, and there. The joints move in straight lines
+        but the flange does not (a base rotation sweeps a circle): checking the ends only let
+        a sweep past a wall dip through it (found by bench/envelope.py and a review)."""
+        box, flange = self.box_inside, self.flange
+        mid = [qj + 0.5 * self._rw_s * (0.75 * w + 0.25 * w1) for qj, w, w1 in zip(q, v, v1)]
+        if not (box(flange(rest)) and box(flange(end)) and box(flange(mid))):
+            return False
+        return all(box(flange([e + f * (x - e) for e, x in zip(end, rest)]))
+                   for f in self._BRAKE_SAMPLES)
 
     def _return_speeds(self, q) -> list[float]:
         """Slow joint speeds that bring the arm back inside the joint limits and the box."""

@@ -191,7 +191,8 @@ def test_nan_command_never_reaches_the_model(monkeypatch):
 
 
 def test_braking_starts_before_the_limit_every_substep(monkeypatch):
-    """Driven outward at full current toward -150 deg, the filter brakes with the full current
+    """Driven outward at full current toward -150 deg, the filter stops pushing (zero current)
+    once one more cycle's push could not be braked in time, and brakes with the full current
     from the substep at which the horn could no longer stop before the limit."""
     rt = sim_runtime(position_deg=-120)
     seen = record(rt, monkeypatch)
@@ -199,9 +200,11 @@ def test_braking_starts_before_the_limit_every_substep(monkeypatch):
     lo = math.radians(-150)
     for _ in range(50):
         rt.wait_cycle()
-    first_brake = next(k for k, (c, _) in enumerate(seen) if c != -100.0)
-    assert seen[first_brake][0] == 100.0
-    assert seen[first_brake][1] > lo  # braking began inside the range
+    first = next(k for k, (c, _) in enumerate(seen) if c != -100.0)
+    assert seen[first][0] in (0.0, 100.0)  # the push refused, or braking at once
+    assert seen[first][1] > lo  # inside the range
+    braking = [pos for c, pos in seen[first:] if c == 100.0]
+    assert braking and braking[0] > lo  # full braking began inside the range
     assert min(pos for _, pos in seen) > lo - math.radians(2)
 
 
