@@ -143,6 +143,40 @@ class PtyServer:
     def _on_start(self, now: float) -> None:
         """Called once the pty exists, before the thread starts."""
 
+    def _garble(self, data: bytes) -> bytes:
+        """``data`` under the per-byte ``corrupt_rate`` (one flipped bit) and ``drop_rate`` (a
+        lost byte) the subclass sets, drawn from its ``_rng``; counted in ``corrupted_bytes``
+        and ``dropped_bytes``. (Whole-message faults are :mod:`taskforge.devices.faults`'.)"""
+        if not (self.corrupt_rate or self.drop_rate):
+            return data
+        rng, out = self._rng, bytearray()
+        for byte in data:
+            if self.drop_rate and rng.random() < self.drop_rate:
+                self.dropped_bytes += 1
+                continue
+            if self.corrupt_rate and rng.random() < self.corrupt_rate:
+                byte ^= 1 << rng.randrange(8)
+                self.corrupted_bytes += 1
+            out.append(byte)
+        return bytes(out)
+
+    def _write_reply(self, master: int, data: bytes, timeout: float = 0.05) -> None:
+        """Write a reply; if nobody reads the pty for ``timeout`` s, the rest is lost (as on a
+        wire), counted in ``overflow_bytes``."""
+        view = memoryview(data)
+        deadline = time.monotonic() + timeout
+        while view:
+            try:
+                view = view[os.write(master, view):]
+            except BlockingIOError:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    break
+                select.select([], [master], [], remaining)
+            except OSError:
+                break
+        self.overflow_bytes += len(view)
+
     def _serve(self) -> None:
         raise NotImplementedError
 

@@ -144,37 +144,7 @@ class DxlXServer(PtyServer):
         sent = self._garble(reply)
         if self.reply_log is not None:
             self.reply_log.append((reply, sent))
-        self._send(master, sent)
-
-    def _garble(self, reply: bytes) -> bytes:
-        if not (self.corrupt_rate or self.drop_rate):
-            return reply
-        rng, out = self._rng, bytearray()
-        for byte in reply:
-            if self.drop_rate and rng.random() < self.drop_rate:
-                self.dropped_bytes += 1
-                continue
-            if self.corrupt_rate and rng.random() < self.corrupt_rate:
-                byte ^= 1 << rng.randrange(8)
-                self.corrupted_bytes += 1
-            out.append(byte)
-        return bytes(out)
-
-    def _send(self, master: int, data: bytes) -> None:
-        """Write a reply; if nobody reads the pty for 50 ms, the rest is lost (as on a wire)."""
-        view = memoryview(data)
-        deadline = time.monotonic() + 0.05
-        while view:
-            try:
-                view = view[os.write(master, view) :]
-            except BlockingIOError:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    break
-                select.select([], [master], [], remaining)
-            except OSError:
-                break
-        self.overflow_bytes += len(view)
+        self._write_reply(master, sent)
 
     def _on_goal_current(self, now: float, goal_ma: float) -> None:
         self.commands.append((now, goal_ma))

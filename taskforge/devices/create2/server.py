@@ -524,20 +524,6 @@ class Create2Server(PtyServer):
         self._send(b"".join(held))
 
     # -- the wire -----------------------------------------------------------------------------
-    def _garble(self, data: bytes) -> bytes:
-        if not (self.corrupt_rate or self.drop_rate):
-            return data
-        rng, out = self._rng, bytearray()
-        for byte in data:
-            if self.drop_rate and rng.random() < self.drop_rate:
-                self.dropped_bytes += 1
-                continue
-            if self.corrupt_rate and rng.random() < self.corrupt_rate:
-                byte ^= 1 << rng.randrange(8)
-                self.corrupted_bytes += 1
-            out.append(byte)
-        return bytes(out)
-
     def _send(self, data: bytes) -> None:
         """Write without waiting: bytes nobody reads are lost once the pty is full (as on a
         wire, the robot does not wait for its host)."""

@@ -271,13 +271,13 @@ class DxlServer(PtyServer):
             self._held.append(sent)  # a stalled link: written when the burst ends
             self.faults.count_delayed()
             return
-        self._send(master, sent)
+        self._write_reply(master, sent)
 
     def _flush_held(self, master: int, now: float) -> None:
         """Write the replies a delay burst held, together and in order, once it is over."""
         if self._held and self.faults.hold_until(now) is None:
             held, self._held = self._held, []
-            self._send(master, b"".join(held))
+            self._write_reply(master, b"".join(held))
 
     def _poll_faults(self, now: float) -> None:
         """Start the one-shot faults that are due (with the lock; every wake-up and request)."""
@@ -302,37 +302,6 @@ class DxlServer(PtyServer):
         master, self._fds[0] = self._fds[0], -1  # stop() must not close a reused number
         with contextlib.suppress(OSError):
             os.close(master)
-
-    def _garble(self, reply: bytes) -> bytes:
-        """The legacy per-byte ``corrupt_rate`` / ``drop_rate`` (the server's own draws)."""
-        if not (self.corrupt_rate or self.drop_rate):
-            return reply
-        rng, out = self._rng, bytearray()
-        for byte in reply:
-            if self.drop_rate and rng.random() < self.drop_rate:
-                self.dropped_bytes += 1
-                continue
-            if self.corrupt_rate and rng.random() < self.corrupt_rate:
-                byte ^= 1 << rng.randrange(8)
-                self.corrupted_bytes += 1
-            out.append(byte)
-        return bytes(out)
-
-    def _send(self, master: int, data: bytes) -> None:
-        """Write a reply; if nobody reads the pty for 50 ms, the rest is lost (as on a wire)."""
-        view = memoryview(data)
-        deadline = time.monotonic() + 0.05
-        while view:
-            try:
-                view = view[os.write(master, view) :]
-            except BlockingIOError:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    break
-                select.select([], [master], [], remaining)
-            except OSError:
-                break
-        self.overflow_bytes += len(view)
 
     def _on_goal_torque(self, now: float, goal_ma: float) -> None:
         self.commands.append((now, goal_ma))
