@@ -225,7 +225,7 @@ def _ur_state(t, scaling=1.0, safety=1):
 
 
 def test_ur_stream_check_confirms_a_mode_change_on_the_next_message_even_after_a_loss():
-    from taskforge.devices.ur.driver import StreamCheck
+    from taskforge.devices.ur.stream import StreamCheck
 
     check = StreamCheck()
     assert all(check.accept(_ur_state(100 + k * 0.008)) is None for k in range(3))
@@ -236,7 +236,7 @@ def test_ur_stream_check_confirms_a_mode_change_on_the_next_message_even_after_a
 
 
 def test_ur_stream_check_counts_a_message_lost_after_a_held_change():
-    from taskforge.devices.ur.driver import StreamCheck
+    from taskforge.devices.ur.stream import StreamCheck
 
     check = StreamCheck()
     assert all(check.accept(_ur_state(100 + k * 0.008)) is None for k in range(3))
@@ -246,7 +246,7 @@ def test_ur_stream_check_counts_a_message_lost_after_a_held_change():
 
 
 def test_ur_stream_check_refuses_a_single_flipped_mode():
-    from taskforge.devices.ur.driver import StreamCheck
+    from taskforge.devices.ur.stream import StreamCheck
 
     check = StreamCheck()
     assert all(check.accept(_ur_state(100 + k * 0.008)) is None for k in range(3))
@@ -256,7 +256,7 @@ def test_ur_stream_check_refuses_a_single_flipped_mode():
 
 
 def test_ur_stream_check_passes_a_protective_stop_during_a_speed_scaling_ramp():
-    from taskforge.devices.ur.driver import StreamCheck
+    from taskforge.devices.ur.stream import StreamCheck
 
     check = StreamCheck()
     assert all(check.accept(_ur_state(100 + k * 0.008)) is None for k in range(3))
@@ -281,7 +281,7 @@ def test_ur_stopj_goes_out_at_once_when_the_stream_cannot_be_framed():
             for _ in range(5):
                 driver.exchange(uc.HOLD)
             t0 = time.monotonic()
-            server.inject_fault("size")
+            server.inject_fault("size", count=3)  # three in a row: the stream cannot be framed
             for _ in range(10):
                 driver.exchange(uc.HOLD)
                 if driver.stats["protocol_errors"]:

@@ -131,6 +131,11 @@ class UR5Params(DeviceParams):
     connect_timeout_s: float = param(2.0, gt=0.0, le=60.0, unit="s")
     silence_s: float = param(0.25, gt=0.0, le=10.0, unit="s")
     """No message for this long (about 30 of the CB3's) counts as a lost stream: reconnect."""
+    streams: int = param(2, ge=1, le=3)
+    """Connections to the real-time port. The stream has no checksum: with 2 (or 3), a message
+    is acted on only when the copies of two connections agree on every field read, so a
+    corrupt byte is never passed on. 1 relies on the consistency checks alone (a corrupt
+    message may pass, off by about a milliradian)."""
     speedj_accel: float = param(1.4, gt=0.0, le=40.0, unit="rad/s^2")
     speedj_time_s: float | None = param(None, gt=0.0, le=1.0, unit="s")
     """speedj's t (default: the read-write cycle, as the study)."""
@@ -193,7 +198,7 @@ class UR5(Device):
     Params = UR5Params
     schedule = "streamed"
     #: the driver's fault-detection counters beyond the standard ones (driver.STAT_KEYS)
-    stat_keys = ("inconsistent", "lost", "late")
+    stat_keys = ("inconsistent", "mismatched", "unconfirmed", "misframed", "lost", "late")
     packet_fields = PACKET_FIELDS
     command_fields = (
         FieldSpec("mode", "enum", 0.0, 3.0, "0 speedj, 1 servoj, 2 movej, 3 stopj"),
@@ -512,7 +517,7 @@ class UR5(Device):
         return UR5Driver(
             host, port, p.dashboard_port, settings=self.script_settings(), policy=self.policy(),
             frame=p.frame, connect_timeout_s=p.connect_timeout_s, silence_s=p.silence_s,
-            retries=p.reconnect.retries, retry_delay_s=p.reconnect.delay_s,
+            retries=p.reconnect.retries, retry_delay_s=p.reconnect.delay_s, streams=p.streams,
         )  # fmt: skip
 
     @contextlib.contextmanager

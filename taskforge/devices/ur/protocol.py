@@ -27,7 +27,7 @@ import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from operator import itemgetter
-from typing import Literal
+from typing import Literal, NamedTuple
 
 from taskforge.errors import ProtocolError
 
@@ -160,6 +160,7 @@ _VERSION_FIELDS = (
     "digital_outputs", "program_state", "elbow_position", "elbow_velocity", "safety_status",
 )
 _SIZE = struct.Struct(">i")
+_TIME = struct.Struct(">d")  # the first double, at offset 4
 
 
 @dataclass(frozen=True, slots=True)
@@ -456,6 +457,17 @@ def _normalise(name: str, value: object, count: int) -> object:
 
 
 # -- stream framing -------------------------------------------------------------------------
+#: size fields in a row that differ from a pinned size before :class:`MessageFramer` gives up
+MAX_MISFRAMED = 3
+
+
+class Refused(NamedTuple):
+    """A message :class:`MessageFramer` dropped: its time field as read (may be corrupt too)."""
+
+    time: float
+    why: str
+
+
 class MessageFramer:
     """Split a real-time client TCP stream into messages, by each message's own size field.
 
@@ -466,15 +478,31 @@ class MessageFramer:
     :class:`ProtocolError`, messages completed earlier in that same call are lost with the
     connection, and every later ``feed`` raises until :meth:`reset` (the adapter reconnects).
 
+    ``pin=True`` (one TCP connection: every message has the size of the first, and TCP neither
+    loses nor inserts bytes, so message ``k`` starts at ``k * size``): once the first message
+    is framed its size is pinned, and a message whose size field differs is a corrupt size
+    field, not a boundary. It is dropped and counted in ``stats["implausible"]`` (and
+    ``misframed``) and framing goes on at the pinned size, instead of failing the connection.
+    :data:`MAX_MISFRAMED` such fields in a row mean the pinned size itself was wrong (the first
+    message's size field was corrupt into another known size): :class:`ProtocolError`, as for
+    an unknown size.
+
     ``stats``: ``messages`` (returned), ``implausible`` (dropped), ``bad_size`` (unknown size
-    fields met), ``bytes`` (fed). ``last_implausible`` is the reason the latest drop was made.
+    fields met), ``misframed`` (size fields off the pinned size), ``bytes`` (fed).
+    ``last_implausible`` is the reason the latest drop was made. ``feed(data, refused=True)``
+    also returns each dropped message, in its place, as a :class:`Refused` (its time field as
+    read, and why), for a receiver that must know which message it was.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, pin: bool = False) -> None:
         self._buf = bytearray()
         self._error: str | None = None
+        self._pin = pin
+        self.size: int | None = None  #: the pinned size (``pin=True``, after the first message)
+        self._misframed_run = 0
         self.last_implausible: str | None = None
-        self.stats: dict[str, int] = {"messages": 0, "implausible": 0, "bad_size": 0, "bytes": 0}
+        self.stats: dict[str, int] = {"messages": 0, "implausible": 0, "bad_size": 0,
+                                      "misframed": 0, "bytes": 0}
 
     @property
     def pending(self) -> int:
@@ -490,18 +518,23 @@ class MessageFramer:
         """Drop buffered data and clear the failed state (``stats`` are kept), e.g. on reconnect."""
         self._buf.clear()
         self._error = None
+        self.size = None
+        self._misframed_run = 0
 
-    def feed(self, data: bytes) -> list[RTState]:
-        """Append ``data`` and return the messages it completes, in stream order."""
+    def feed(self, data: bytes, refused: bool = False) -> list:
+        """Append ``data`` and return the messages it completes, in stream order (with the
+        dropped ones as :class:`Refused` if ``refused``)."""
         if self._error is not None:
             raise ProtocolError(f"framer failed earlier ({self._error}); reset() it on reconnect")
         buf = self._buf
         buf += data
         self.stats["bytes"] += len(data)
-        out: list[RTState] = []
+        out: list = []
         pos = self._scan(buf, out)
         del buf[:pos]
-        self.stats["messages"] += len(out)
+        if not refused:
+            out = [m for m in out if not isinstance(m, Refused)]
+        self.stats["messages"] += sum(not isinstance(m, Refused) for m in out)
         return out
 
     def _scan(self, buf: bytearray, out: list[RTState]) -> int:
@@ -509,6 +542,12 @@ class MessageFramer:
         n, pos = len(buf), 0
         while n - pos >= 4:
             (size,) = _SIZE.unpack_from(buf, pos)
+            if self.size is not None and size != self.size:
+                if n - pos < self.size:
+                    break
+                out.append(self._misframed(size, buf, pos))
+                pos += self.size
+                continue
             layout = _layout(size)
             if layout is None:
                 self.stats["bad_size"] += 1
@@ -517,13 +556,29 @@ class MessageFramer:
                 raise error
             if n - pos < size:
                 break
+            if self._pin:
+                self.size, self._misframed_run = size, 0
             try:
                 out.append(_decode(buf, pos, layout))
             except ProtocolError as exc:
                 self.stats["implausible"] += 1
                 self.last_implausible = str(exc)
+                out.append(Refused(_TIME.unpack_from(buf, pos + 4)[0], str(exc)))
             pos += size
         return pos
+
+    def _misframed(self, size: int, buf: bytearray, pos: int) -> Refused:
+        """A size field off the pinned size: drop that message, or fail after too many."""
+        self.stats["misframed"] += 1
+        self._misframed_run += 1
+        if self._misframed_run >= MAX_MISFRAMED:
+            self._error = (f"{self._misframed_run} size fields in a row differ from the "
+                           f"connection's {self.size} bytes (last: {size})")
+            raise ProtocolError(self._error, bytes(buf[pos : pos + 4]))
+        self.stats["implausible"] += 1
+        self.last_implausible = (f"size field {size} on a connection of {self.size}-byte "
+                                 "messages (a corrupt size field)")
+        return Refused(_TIME.unpack_from(buf, pos + 4)[0], self.last_implausible)
 
 
 # -- URScript -------------------------------------------------------------------------------

@@ -30,14 +30,16 @@ time, whatever the fault. What each fault does, and what the real driver
 ``tests/devices/ur/test_ur_server_faults.py``; ``device on tcp://127.0.0.1:<port>: `` starts
 every DeviceError text):
 
-* ``corrupt=RATE`` -- bits flipped in the sent messages. The stream has no checksum: the driver
-  drops a message whose content is implausible (NaN, an impossible mode) or inconsistent with
-  the stream (its ``StreamCheck``: actual against target, positions against speeds, whole
-  stream periods, the tool point against the flange; a mode or input change only once the next
-  message confirms it), counted in ``stats["implausible"]`` (``"inconsistent"`` the latter);
-  what passes differs from the truth by less than its ``ConsistencyBounds`` (a joint by about
-  a milliradian), and never in a safety or robot mode or a digital input. A flipped size field
-  cannot be framed: ``protocol_errors`` and a reconnection (stopj first); the cycle goes on.
+* ``corrupt=RATE`` -- bits flipped in the sent messages, in each connection's copy on its own
+  (``corrupted_messages`` counts copies). The stream has no checksum: the driver (2 connections
+  by default) acts on a message only when two copies agree on every field it reads, and drops
+  the others (``stats["mismatched"]``, ``["unconfirmed"]``), so nothing corrupt is passed on; a
+  confirmed message must still be plausible and consistent with the stream (its
+  ``StreamCheck``), all counted in ``stats["implausible"]``. With ``streams=1`` the consistency
+  check alone bounds what passes (a joint off by about a milliradian). A flipped size field
+  drops that message (``misframed``; the driver frames each connection at its fixed size); an
+  unknown size in a connection's first message: ``protocol_errors`` and a reconnection (stopj
+  first). The cycle goes on.
 * ``drop=RATE`` -- whole messages lost. The driver counts them in ``stats["lost"]`` (from the
   controller-time steps) and acts on the next message; the cycle goes on.
 * ``delay=LEN[/EVERY]`` -- messages held for the burst, then written together, in order
@@ -391,16 +393,14 @@ class UR5Server:
         faults = self.faults
         if faults.silent or faults.drops(now):
             return
-        msg = faults.garble(msg, now)
         if faults.hold_until(now) is not None:
             self._held.append(msg)
             return
-        if self._held:  # the burst is over: the held messages go out late, together, in order
-            faults.count_delayed(len(self._held))
-            msg = b"".join(self._held) + msg
-            self._held = []
-        for c in clients:
-            self._send(c, msg)
+        held, self._held = [*self._held, msg], []
+        if len(held) > 1:  # the burst is over: the held messages go out late, together, in order
+            faults.count_delayed(len(held) - 1)
+        for c in clients:  # bytes are corrupted on a link, so each connection's copy on its own
+            self._send(c, b"".join(faults.garble(m, now) for m in held))
 
     def _one_shots(self, now: float) -> None:
         """Apply the one-shot faults that became due (disconnect, silent, device faults)."""

@@ -63,6 +63,15 @@ def lines(server: UR5Server, connection: int | None = None) -> list[urp.Script]:
     return [s for _, s, n in list(server.received) if connection in (None, n)]
 
 
+STREAMS = 2  # the driver's default: connections per attempt, the first carries the lines
+
+
+def primary(attempt: int) -> int:
+    """The server's number of the line-carrying connection of connection attempt ``attempt``
+    (from 1; the driver opens its connections in order, the server numbers them so)."""
+    return (attempt - 1) * STREAMS + 1
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -134,9 +143,10 @@ def test_open_connects_with_nodelay_and_sends_stopj_first(serve, make_driver):
     assert wait_for(lambda: server.commands == 1)
     (first,) = lines(server)
     assert (first.kind, first.a) == ("stopj", SETTINGS.stopj_accel)
-    driver.open()  # idempotent: no second connection
+    driver.open()  # idempotent: no more connections
     time.sleep(0.02)
-    assert server.connections["realtime"] == 1 and server.commands == 1
+    assert server.connections["realtime"] == STREAMS and server.commands == 1
+    assert sorted(n for _, _, n in server.received) == [1]  # the lines go on the first only
     assert driver.stats == dict.fromkeys(STAT_KEYS, 0)
 
 
@@ -291,24 +301,37 @@ def test_an_implausible_message_is_dropped_and_counted(serve, make_driver):
     server.inject_fault("nan", count=3)
     results = run(driver, HOLD, 10)
     assert all(r is not None and all(math.isfinite(v) for v in r) for r in results)
-    assert driver.stats["implausible"] == 3
+    assert driver.stats["implausible"] == 3  # messages (each of their copies was refused)
     assert driver.stats["reconnects"] == driver.stats["disconnects"] == 0
-    assert server.connections["realtime"] == 1
+    assert server.connections["realtime"] == STREAMS
 
 
-def test_an_unknown_message_size_reconnects_and_stopj_comes_first(serve, make_driver):
+def test_a_corrupt_size_field_drops_one_message_not_the_connection(serve, make_driver):
     server = serve()
     driver = make_driver(server)
     driver.open()
     run(driver, HOLD, 2)
-    server.inject_fault("size")
+    server.inject_fault("size")  # an unknown size, mid-stream: framed at the pinned size
+    results = run(driver, HOLD, 10)
+    assert None not in results
+    assert driver.stats["misframed"] == STREAMS and driver.stats["implausible"] == 1
+    assert driver.stats["disconnects"] == driver.stats["protocol_errors"] == 0
+    assert driver.stats["lost"] == 0
+
+
+def test_size_fields_off_in_a_row_reconnect_and_stopj_comes_first(serve, make_driver):
+    server = serve()
+    driver = make_driver(server)
+    driver.open()
+    run(driver, HOLD, 2)
+    server.inject_fault("size", count=urp.MAX_MISFRAMED)  # the pinned size must be wrong
     results = run(driver, uc.speedj_command((0.02, 0, 0, 0, 0, 0)), 10)
     assert results.count(None) == 1
     assert results[-1] is not None
     assert driver.stats["disconnects"] == driver.stats["reconnects"] == 1
     assert driver.stats["protocol_errors"] == 1
-    assert server.connections["realtime"] == 2
-    second = lines(server, connection=2)
+    assert server.connections["realtime"] == 2 * STREAMS
+    second = lines(server, connection=primary(2))
     assert second[0].kind == "stopj" and second[1].kind == "speedj"
 
 
@@ -318,13 +341,28 @@ def test_the_server_closing_the_stream_reconnects(serve, make_driver):
     driver.open()
     move = uc.movej_command(tuple(q + 0.02 for q in Q0), t=0.5)
     run(driver, move, 5)
-    assert server.disconnect_clients() == 1
+    assert server.disconnect_clients() == STREAMS
     results = run(driver, move, 10)
     assert None in results and results[-1] is not None
     assert driver.stats["disconnects"] == driver.stats["reconnects"] == 1
-    assert server.connections["realtime"] == 2
+    assert server.connections["realtime"] == 2 * STREAMS
     # on the new connection: stopj first, then the move again (the controller lost it)
-    assert [s.kind for s in lines(server, connection=2)] == ["stopj", "movej"]
+    assert [s.kind for s in lines(server, connection=primary(2))] == ["stopj", "movej"]
+
+
+def test_one_connection_closing_reconnects_them_all(serve, make_driver):
+    server = serve()
+    driver = make_driver(server)
+    driver.open()
+    run(driver, HOLD, 3)
+    with server.lock:  # the second connection only: the stream must still be confirmed
+        mirror = next(c for c in server._clients.values() if c.number == 2)
+        server._drop(mirror)
+    results = run(driver, HOLD, 10)
+    assert None in results and results[-1] is not None
+    assert driver.stats["disconnects"] == driver.stats["reconnects"] == 1
+    assert server.connections["realtime"] == 2 * STREAMS
+    assert lines(server, connection=primary(2))[0].kind == "stopj"
 
 
 def test_the_server_gone_for_good_raises_naming_the_address(serve, make_driver):
@@ -370,11 +408,11 @@ def test_a_silent_stream_reconnects_once_it_resumes(serve, make_driver):
     assert time.monotonic() - silent < 3.0
     assert driver.stats["timeouts"] == 1
     assert driver.stats["disconnects"] == driver.stats["reconnects"] == 1
-    attempts = server.connections["realtime"] - 1
+    attempts = server.connections["realtime"] // STREAMS - 1
     assert attempts >= 1  # (typically 2: the first attempt meets the silence too)
     # every connection, even one that met only silence, got stopj first
     for n in range(2, attempts + 2):
-        assert lines(server, connection=n)[0].kind == "stopj"
+        assert lines(server, connection=primary(n))[0].kind == "stopj"
 
 
 def test_a_stream_silent_for_good_raises_within_a_bounded_time(serve, make_driver):
@@ -392,8 +430,8 @@ def test_a_stream_silent_for_good_raises_within_a_bounded_time(serve, make_drive
     message = str(info.value)
     assert f"tcp://127.0.0.1:{server.ports[0]}" in message
     assert "no message for 0.1 s" in message and "no real-time message within 0.1 s" in message
-    assert server.connections["realtime"] == 3
-    assert [lines(server, connection=n)[0].kind for n in (2, 3)] == ["stopj", "stopj"]
+    assert server.connections["realtime"] == 3 * STREAMS
+    assert [lines(server, connection=primary(n))[0].kind for n in (2, 3)] == ["stopj", "stopj"]
     server.pause_stream(0.0)
 
 
@@ -550,7 +588,7 @@ def test_close_sends_stopj_and_is_idempotent(serve, make_driver):
     with pytest.raises(DeviceError, match="before open"):
         driver.exchange(HOLD)
     driver.open()  # a closed driver opens again
-    assert wait_for(lambda: server.connections["realtime"] == 2)
+    assert wait_for(lambda: server.connections["realtime"] == 2 * STREAMS)
 
 
 def test_send_safe_sends_stopj_and_never_raises(serve, make_driver):

@@ -287,7 +287,8 @@ def test_framer_several_messages_in_one_feed():
     framer = ur.MessageFramer()
     assert framer.feed(data + data[:10]) == states
     assert framer.pending == 10
-    assert framer.stats == {"messages": 5, "implausible": 0, "bad_size": 0, "bytes": 5 * 1060 + 10}
+    assert framer.stats == {"messages": 5, "implausible": 0, "bad_size": 0, "misframed": 0,
+                            "bytes": 5 * 1060 + 10}
 
 
 @pytest.mark.parametrize("size", [1044, 1060])
@@ -531,3 +532,38 @@ def test_script_round_trip(script):
 def test_rt_round_trip_any_finite_values(size, q, t):
     state = ur.make_state(size, q_actual=q, time=t, tcp_force=q)
     assert ur.decode_message(ur.encode_message(state)) == state
+
+
+def _with_size(msg: bytes, size: int) -> bytes:
+    return struct.pack(">i", size) + msg[4:]
+
+
+def test_a_pinned_framer_drops_a_corrupt_size_field_and_frames_on():
+    msgs = [ur.encode_message(ur.make_state(1060, time=0.008 * k)) for k in range(6)]
+    framer = ur.MessageFramer(pin=True)
+    data = b"".join([msgs[0], _with_size(msgs[1], 1044), _with_size(msgs[2], 7), *msgs[3:]])
+    out = framer.feed(data, refused=True)
+    assert [type(m).__name__ for m in out] == ["RTState", "Refused", "Refused", "RTState",
+                                              "RTState", "RTState"]
+    assert [m.time for m in out] == pytest.approx([0.008 * k for k in range(6)])
+    assert "size field 1044" in out[1].why and framer.size == 1060
+    assert framer.stats["misframed"] == 2 and framer.stats["implausible"] == 2
+    assert framer.stats["messages"] == 4
+    assert len(framer.feed(b"")) == 0  # refused marks only when asked for
+
+
+def test_a_pinned_framer_fails_after_too_many_size_fields_in_a_row():
+    msgs = [ur.encode_message(ur.make_state(1060, time=0.008 * k)) for k in range(5)]
+    framer = ur.MessageFramer(pin=True)
+    bad = [_with_size(m, 1044) for m in msgs[1:1 + ur.MAX_MISFRAMED]]
+    with pytest.raises(ProtocolError, match="size fields in a row differ"):
+        framer.feed(b"".join([msgs[0], *bad]))
+    assert framer.failed
+    framer.reset()
+    assert framer.size is None and len(framer.feed(msgs[4])) == 1
+
+
+def test_an_unpinned_framer_still_fails_on_an_unknown_size():
+    msgs = [ur.encode_message(ur.make_state(1060, time=0.008 * k)) for k in range(2)]
+    with pytest.raises(ProtocolError, match="unknown real-time message size 7"):
+        ur.MessageFramer().feed(msgs[0] + _with_size(msgs[1], 7))

@@ -32,7 +32,7 @@ from taskforge.devices.ur.device import (
     UR5Params,
     packet_from_state,
 )
-from taskforge.devices.ur.driver import STAT_KEYS, ConsistencyBounds, StreamCheck, UR5Driver
+from taskforge.devices.ur.driver import STAT_KEYS, UR5Driver
 from taskforge.devices.ur.server import (
     DEVICE_FAULTS,
     PROG,
@@ -41,6 +41,7 @@ from taskforge.devices.ur.server import (
     moving_arm_stream,
     serve_subprocess,
 )
+from taskforge.devices.ur.stream import StreamCheck, StreamReceiver
 from taskforge.env import TimedEnv
 from taskforge.errors import DeviceError, ProtocolError, ResetFailed
 from taskforge.resets import steps
@@ -72,6 +73,14 @@ def wait_for(predicate, timeout: float = 3.0, step: float = 0.005) -> bool:
             return True
         time.sleep(step)
     return bool(predicate())
+
+
+STREAMS = 2  # the driver's default: connections per attempt, the first carries the lines
+
+
+def primary(attempt: int, streams: int = STREAMS) -> int:
+    """The server's number of the line-carrying connection of connection attempt ``attempt``."""
+    return (attempt - 1) * streams + 1
 
 
 def kinds(server: UR5Server, connection: int | None = None) -> list[str]:
@@ -228,8 +237,30 @@ def test_stats_have_the_fault_counters(serve):
 
 # -- link faults at the wire, with the real driver ----------------------------------------------
 def test_corrupt_bytes_are_rejected_counted_and_never_passed_on(serve, make_driver):
+    """Two connections (the default): a message is passed on only when both copies agree, so
+    every packet passed on is exactly the controller's."""
     server = serve("corrupt=0.002", seed=5)
     driver = make_driver(server, retries=20, retry_delay_s=0.01)
+    driver.open()
+    results = [driver.exchange(HOLD) for _ in range(150)]  # the arm at rest: every value known
+    counts = server.faults.counts
+    assert counts["corrupted_messages"] > 50 and server.faults.onset("corrupt") is not None
+    assert driver.stats["implausible"] > 10, driver.stats
+    assert driver.stats["mismatched"] > 0  # found by the copies
+    good = [r for r in results if r is not None]
+    assert len(good) > 50
+    truth = packet_from_state(urp.decode_message(urp.encode_message(server._state())), "study")
+    for r in good:  # exactly the truth (but the controller time), with the arm at rest
+        assert r[:-1] == truth[:-1]
+    assert driver.stats["lost"] == 0  # refused messages are not lost ones
+    assert driver.stats["reconnects"] == driver.stats["disconnects"]
+    for n in range(2, server.connections["realtime"] // STREAMS + 1):
+        assert kinds(server, primary(n))[:1] == ["stopj"]
+
+
+def test_with_one_connection_corrupt_bytes_pass_only_within_the_bounds(serve, make_driver):
+    server = serve("corrupt=0.002", seed=5)
+    driver = make_driver(server, retries=20, retry_delay_s=0.01, streams=1)
     driver.open()
     results = [driver.exchange(HOLD) for _ in range(150)]  # the arm at rest: every value known
     counts = server.faults.counts
@@ -246,7 +277,6 @@ def test_corrupt_bytes_are_rejected_counted_and_never_passed_on(serve, make_driv
         assert (value(r, "safety_mode"), value(r, "robot_mode")) == (1.0, 7.0)
         assert (value(r, "speed_scaling"), value(r, "digital_inputs")) == (1.0, 0.0)
     assert driver.stats["lost"] == 0  # refused messages are not lost ones
-    # a corrupt size field cannot be framed: the driver reconnects, stopj first
     assert driver.stats["reconnects"] == driver.stats["disconnects"]
     for n in range(2, server.connections["realtime"] + 1):
         assert kinds(server, n)[:1] == ["stopj"]
@@ -296,7 +326,8 @@ def test_a_delay_beyond_the_silence_bound_reconnects(serve, make_driver):
     assert None in results and results[-1] is not None
     assert driver.stats["timeouts"] == 1
     assert driver.stats["disconnects"] == driver.stats["reconnects"] == 1
-    assert kinds(server, server.connections["realtime"])[0] == "stopj"
+    last = server.connections["realtime"] // STREAMS
+    assert kinds(server, primary(last))[0] == "stopj"
 
 
 def test_a_disconnect_reconnects_with_stopj_first(serve, make_driver):
@@ -309,8 +340,8 @@ def test_a_disconnect_reconnects_with_stopj_first(serve, make_driver):
         driver.exchange(move)
     assert server.faults.counts["disconnect"] == 1
     assert driver.stats["disconnects"] == driver.stats["reconnects"] == 1
-    assert server.connections["realtime"] == 2
-    assert kinds(server, 2)[:2] == ["stopj", "speedj"]
+    assert server.connections["realtime"] == 2 * STREAMS
+    assert kinds(server, primary(2))[:2] == ["stopj", "speedj"]
 
 
 def test_a_disconnect_without_retries_raises_naming_the_port(serve, make_driver):
@@ -420,7 +451,7 @@ def test_the_old_hooks_still_work_beside_the_new_faults(serve, make_driver):
     results = [driver.exchange(HOLD) for _ in range(20)]
     assert all(r is not None for r in results)
     assert driver.stats["implausible"] == 2
-    assert server.disconnect_clients() == 1
+    assert server.disconnect_clients() == STREAMS
 
 
 # -- detection, measured offline on a recorded stream -------------------------------------------
@@ -430,13 +461,14 @@ def _clean_stream(n: int) -> list[bytes]:
 
 
 def _through_the_driver_checks(stream: list[bytes], rate: float, seed: int) -> dict:
-    """Garble ``stream`` and pass it through the driver's framing and StreamCheck, as
-    ``UR5Driver._feed`` does (a framing error: a new connection, whose first message is the
-    reference, not data); how far each accepted message is from the truth."""
+    """Garble ``stream`` and pass it through the driver's receiver on one connection
+    (``StreamReceiver(1)``, as ``UR5Driver`` with ``streams=1``: a framing error is a new
+    connection, whose first message is the reference, not data); how far each accepted message
+    is from the truth."""
     injector = FaultInjector([Fault("corrupt", rate=rate)], seed=seed) if rate else None
     if injector:
         injector.arm(0.0)
-    framer, check = urp.MessageFramer(), StreamCheck(ConsistencyBounds())
+    rx = StreamReceiver(1)
     out = {"corrupted": 0, "framing": 0, "dropped": 0, "accepted": 0, "accepted_corrupt": 0}
     worst: dict[str, float] = {}
     first = True
@@ -444,19 +476,13 @@ def _through_the_driver_checks(stream: list[bytes], rate: float, seed: int) -> d
         data = injector.garble(raw, 1.0) if injector else raw
         out["corrupted"] += data != raw
         try:
-            states = framer.feed(data)
-            if any(s.size != 1060 for s in states):
-                raise ProtocolError("size changed")
+            states = rx.feed(0, data)
         except ProtocolError:
             out["framing"] += 1
-            framer.reset()
-            check.reset()
+            rx.reset()
             first = True
             continue
         for s in states:
-            if check.accept(s) is not None:
-                out["dropped"] += 1
-                continue
             if first:
                 first = False
                 continue
@@ -469,7 +495,7 @@ def _through_the_driver_checks(stream: list[bytes], rate: float, seed: int) -> d
                 split = f.name[-1].isdigit() or f.name.startswith(("flange_", "tool_"))
                 group = f.name.rsplit("_", 1)[0] if split else f.name
                 worst[group] = max(worst.get(group, 0.0), abs(a - b))
-    out["dropped"] += framer.stats["implausible"]
+    out["dropped"] = rx.stats["implausible"]
     out["worst"] = worst
     return out
 

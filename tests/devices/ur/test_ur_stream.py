@@ -1,0 +1,209 @@
+"""The UR5 driver's receiving logic without sockets (``taskforge.devices.ur.stream``): copies
+confirmed by a vote across connections, then the stream's consistency check."""
+
+from __future__ import annotations
+
+import dataclasses
+import struct
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from taskforge.devices.faults import Fault, FaultInjector
+from taskforge.devices.ur import protocol as urp
+from taskforge.devices.ur.server import moving_arm_stream
+from taskforge.devices.ur.stream import (
+    CONFIRMED_FIELDS,
+    CopyVote,
+    StreamReceiver,
+    confirmed_fields,
+)
+
+PERIOD = 0.008
+STREAM = moving_arm_stream(400)  # a moving arm: speedj, movej, servoj and stopj phases
+TRUTH = {urp.decode_message(m).time: urp.decode_message(m) for m in STREAM}
+
+
+def state(k: int, **fields) -> urp.RTState:
+    return urp.make_state(1060, time=PERIOD * k, **fields)
+
+
+def refused(k: int) -> urp.Refused:
+    return urp.Refused(PERIOD * k, "q_actual[0] is not finite")
+
+
+def flip(msg: bytes, offset: int, bit: int = 0) -> bytes:
+    buf = bytearray(msg)
+    buf[offset] ^= 1 << bit
+    return bytes(buf)
+
+
+# -- CopyVote ---------------------------------------------------------------------------------
+def test_a_message_counts_once_both_copies_agree():
+    vote = CopyVote(2)
+    assert vote.add(0, state(1)) is None
+    assert vote.add(1, state(1)) == state(1)
+    assert vote.add(1, state(1)) is None  # a repeat decides nothing
+    assert (vote.confirmed, vote.mismatched, vote.unconfirmed, vote.implausible) == (1, 0, 0, 0)
+
+
+def test_copies_that_differ_in_a_field_read_are_refused_once():
+    vote = CopyVote(2)
+    vote.add(0, state(1, q_actual=(0.1, 0, 0, 0, 0, 0)))
+    assert vote.add(1, state(1, q_actual=(0.1000001, 0, 0, 0, 0, 0))) is None
+    assert vote.mismatched == 1 and vote.take_refused() == 1 and vote.take_refused() == 0
+    assert "copies differ" in vote.last_refused
+
+
+def test_copies_that_differ_only_in_a_field_nobody_reads_are_confirmed():
+    assert "motor_temperatures" not in CONFIRMED_FIELDS
+    vote = CopyVote(2)
+    vote.add(0, state(1, motor_temperatures=(30.0,) * 6))
+    assert vote.add(1, state(1, motor_temperatures=(31.0,) * 6)) is not None
+
+
+def test_a_copy_missing_is_given_up_when_a_newer_message_is_confirmed():
+    vote = CopyVote(2)
+    vote.add(0, state(1))  # its copy on connection 1 never comes
+    vote.add(0, state(2))
+    assert vote.add(1, state(2)) == state(2)
+    assert vote.unconfirmed == 1 and vote.take_refused() == 1
+    assert vote.add(1, state(1)) is None and vote.confirmed == 1  # too late: decided
+
+
+def test_a_copy_its_framer_refused_is_counted_as_implausible_with_the_reason():
+    vote = CopyVote(2)
+    vote.add(0, refused(1))  # no quorum is left: decided at once
+    assert vote.implausible == 1 and vote.mismatched == 0
+    assert "a copy refused (q_actual[0] is not finite)" in vote.last_refused
+    assert vote.add(1, state(1)) is None and vote.implausible == 1
+
+
+def test_a_corrupt_time_is_a_message_of_its_own_and_never_confirmed():
+    vote = CopyVote(2)
+    assert vote.add(0, state(1)) is None
+    assert vote.add(1, dataclasses.replace(state(1), time=PERIOD + 1e-12)) is None
+    assert vote.confirmed == 0
+    assert vote.add(0, state(2)) is None and vote.add(1, state(2)) == state(2)
+    assert vote.unconfirmed == 2  # the two halves of message 1
+    assert vote.add(0, dataclasses.replace(state(3), time=float("nan"))) is None  # ignored
+    assert vote.add(0, state(0)) is None and vote.unconfirmed == 2  # older: ignored
+
+
+def test_two_of_three_confirm_and_the_odd_copy_changes_nothing():
+    vote = CopyVote(3)
+    odd = state(1, safety_mode=3)
+    assert vote.add(2, odd) is None and vote.add(0, state(1)) is None
+    assert vote.add(1, state(1)) == state(1)
+    assert (vote.confirmed, vote.mismatched) == (1, 0)
+
+
+def test_three_copies_that_all_differ_are_refused_as_soon_as_no_quorum_is_left():
+    vote = CopyVote(3)
+    vote.add(0, state(1, safety_mode=1))
+    vote.add(1, state(1, safety_mode=3))
+    assert vote.mismatched == 0  # a third copy could still agree with one of them
+    vote.add(2, state(1, safety_mode=5))
+    assert vote.mismatched == 1 and vote.take_refused() == 1
+
+
+def test_a_refused_copy_among_three_leaves_a_quorum_of_the_others():
+    vote = CopyVote(3)
+    vote.add(0, refused(1))
+    vote.add(1, state(1))
+    assert vote.add(2, state(1)) == state(1)
+
+
+def test_the_pending_window_is_bounded():
+    vote = CopyVote(2, window=4)
+    for k in range(1, 11):
+        vote.add(0, state(k))  # connection 1 never delivers
+    assert len(vote._ballots) == 4 and vote.unconfirmed == 6
+
+
+def test_one_copy_is_its_own_confirmation():
+    vote = CopyVote(1)
+    assert vote.add(0, state(1)) == state(1)
+    assert vote.add(0, refused(2)) is None and vote.implausible == 1
+
+
+@pytest.mark.parametrize(("copies", "quorum"), [(0, None), (2, 3), (2, 0)])
+def test_a_vote_that_cannot_be_held_is_refused(copies, quorum):
+    with pytest.raises(ValueError, match="must be"):
+        CopyVote(copies, quorum)
+
+
+# -- StreamReceiver ---------------------------------------------------------------------------
+def feed_all(rx: StreamReceiver, copies: list[list[bytes]]) -> list[urp.RTState]:
+    """Feed the connections' byte streams message by message, interleaved."""
+    out = []
+    for parts in zip(*copies):
+        for k, data in enumerate(parts):
+            out += rx.feed(k, data)
+    return out
+
+
+@pytest.mark.parametrize("streams", [1, 2, 3])
+def test_a_clean_stream_is_accepted_whole(streams):
+    rx = StreamReceiver(streams)
+    got = feed_all(rx, [STREAM] * streams)
+    assert len(got) == len(STREAM)
+    assert rx.stats == dict.fromkeys(StreamReceiver.STAT_KEYS, 0) and rx.check.lost == 0
+
+
+def test_a_flipped_low_bit_on_one_connection_is_not_passed_on():
+    """A flip in a double's last bit is consistent with the stream (one connection cannot see
+    it); the other connection's copy disagrees."""
+    k = 200
+    bad = flip(STREAM[k], 4 + 8 * 31 + 7)  # q_actual[0]'s least significant byte
+    assert urp.decode_message(bad).q_actual[0] != urp.decode_message(STREAM[k]).q_actual[0]
+    one = StreamReceiver(1)
+    assert len(feed_all(one, [[*STREAM[:k], bad, *STREAM[k + 1:]]])) == len(STREAM)
+    two = StreamReceiver(2)
+    got = feed_all(two, [[*STREAM[:k], bad, *STREAM[k + 1:]], STREAM])
+    assert len(got) == len(STREAM) - 1 and two.stats["mismatched"] == 1
+    assert all(confirmed_fields(s) == confirmed_fields(TRUTH[s.time]) for s in got)
+    assert two.check.lost == 0  # refused, not lost
+
+
+def test_a_corrupt_size_field_costs_one_message():
+    k = 100
+    bad = struct.pack(">i", 1044) + STREAM[k][4:]
+    rx = StreamReceiver(2)
+    got = feed_all(rx, [[*STREAM[:k], bad, *STREAM[k + 1:]], STREAM])
+    assert len(got) == len(STREAM) - 1
+    assert rx.stats["misframed"] == 1 and rx.stats["implausible"] == 1
+
+
+def test_a_message_missing_on_one_connection_is_unconfirmed_not_lost():
+    k = 50
+    rx = StreamReceiver(2)
+    got = feed_all(rx, [[*STREAM[:k], b"", *STREAM[k + 1:]], STREAM])
+    assert len(got) == len(STREAM) - 1
+    assert rx.stats["unconfirmed"] == 1 and rx.check.lost == 0
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), rate=st.sampled_from([1e-4, 1e-3, 1e-2]),
+       streams=st.sampled_from([2, 3]), both=st.booleans())
+def test_corrupt_copies_are_never_passed_on(seed, rate, streams, both):
+    """Independent bit flips on every connection (or all but the first): every message the
+    receiver accepts has exactly the controller's values in every field read."""
+    injectors = [FaultInjector([Fault("corrupt", rate=rate)], seed=seed + k)
+                 for k in range(streams)]
+    for inj in injectors:
+        inj.arm(0.0)
+    copies = [[m if (k == 0 and not both) else injectors[k].garble(m, 1.0) for m in STREAM]
+              for k in range(streams)]
+    rx = StreamReceiver(streams)
+    got = []
+    for parts in zip(*copies):
+        for k, data in enumerate(parts):
+            try:
+                got += rx.feed(k, data)
+            except Exception as exc:  # only the declared error: the driver reconnects
+                assert type(exc).__name__ == "ProtocolError"
+                rx.reset()
+    for s in got:
+        assert confirmed_fields(s) == confirmed_fields(TRUTH[s.time])
