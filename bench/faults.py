@@ -5,7 +5,10 @@ what it sends at a rate (``--fault corrupt=RATE``) and records every message as 
 sent; the real driver runs ``--packets`` read-write cycles against it, and each packet the
 driver accepted is compared with what the device really sent. Printed per robot: messages
 corrupted, corrupted ones the format's own check would let through, packets accepted, corrupt
-packets accepted (the figure that must be 0).
+packets accepted (the figure that must be 0). The UR5's stream has no checksum: its driver reads
+two connections and passes a message on only when both copies agree (the server corrupts each
+copy on its own, as a link would); the ``x1 conn`` row, the consistency checks alone, is printed
+for comparison and does not count toward the exit status.
 
 Part 2, each task through each fault (a whole ``taskforge run`` on the wall clock, in this
 process, with the device loop in its own process and the robot's server in a thread of this one).
@@ -236,53 +239,71 @@ def create2_at_driver(rate: float, packets: int) -> AtDriver:
                     f"{stats['implausible_odometry']}, resyncs {stats['resyncs']}{stopped}")
 
 
-def ur_at_driver(rate: float, packets: int) -> AtDriver:
-    """The UR5 driver's framing and consistency check (``MessageFramer`` + ``StreamCheck``, as
-    ``UR5Driver._feed`` runs them) over ``packets`` real-time messages of a moving arm, built by
-    the controller model and corrupted by the server's injector; each accepted message is
-    compared with the one built. Offline, so that every message can be paired with its truth
-    (over TCP the driver sees only the newest of each cycle). The format has no checksum."""
-    from taskforge.devices.faults import FaultInjector
+def ur_at_driver(rate: float, packets: int, streams: int = 2) -> AtDriver:
+    """The real UR5Driver (``streams`` connections, 2 by default) runs ``packets`` cycles of a
+    moving arm against the UR5Server, which corrupts each connection's copy of every message on
+    its own; every packet the driver passes on is compared, field by field, with the message the
+    controller built at that controller time. The format has no checksum: with 2 connections a
+    message is passed on only when both copies agree; with 1 only the consistency checks
+    stand, and what they let through is counted as corrupt when off by more than a sensor's
+    resolution (any difference at all in the note)."""
+    from taskforge.devices.ur import commands as uc
     from taskforge.devices.ur import protocol as urp
-    from taskforge.devices.ur.device import PACKET_FIELDS, packet_from_state
-    from taskforge.devices.ur.driver import ConsistencyBounds, StreamCheck
-    from taskforge.devices.ur.server import moving_arm_stream
-    from taskforge.errors import ProtocolError
+    from taskforge.devices.ur.device import PACKET_FIELDS, UR5, UR5Params, packet_from_state
+    from taskforge.devices.ur.driver import UR5Driver
+    from taskforge.devices.ur.server import UR5Server
 
-    stream = moving_arm_stream(packets)
-    injector = FaultInjector([Fault("corrupt", rate=rate)], seed=11)
-    injector.arm(0.0)
-    framer, check = urp.MessageFramer(), StreamCheck(ConsistencyBounds())
-    corrupted = accepted = wrong = material = 0
-    first = True
-    for raw in stream:
-        data = injector.garble(raw, 1.0)
-        corrupted += data != raw
-        try:
-            states = framer.feed(data)
-            if any(st.size != 1060 for st in states):
-                raise ProtocolError("size changed")  # the driver reconnects
-        except ProtocolError:
-            framer.reset()
-            check.reset()
-            first = True
-            continue
-        for st in states:
-            if check.accept(st) is not None:
-                continue
-            if first:  # a new connection's first message is the reference, not data
-                first = False
-                continue
-            accepted += 1
-            got, truth = (packet_from_state(x, "study") for x in (st, urp.decode_message(raw)))
-            if got != truth:
-                wrong += 1
-                material += any(abs(a - b) > _UR_RESOLUTION.get(f.unit, 1e-4)
-                                for f, a, b in zip(PACKET_FIELDS, got, truth))
-    return AtDriver("ur5", "1060-byte real-time msgs", len(stream), corrupted,
-                    "no checksum", accepted, material,
-                    f"accepted with any difference {wrong} (last bits of doubles); "
-                    f"corrupt-accepted counts those off by more than the sensors' resolution")
+    p = UR5Params()
+    server = UR5Server(q0=(1.5, -2.0, 1.4, -0.7, 1.6, 1.0), record_messages=4 * packets + 1000,
+                       seed=11)
+    server.start()
+    port, dash = server.ports
+    driver = UR5Driver("127.0.0.1", port, dash, settings=UR5(p, name="ur5").script_settings(),
+                       policy=uc.ProtectiveStopPolicy(), silence_s=p.silence_s,
+                       retries=p.reconnect.retries, retry_delay_s=p.reconnect.delay_s,
+                       streams=streams)
+    got, stopped = [], ""
+    try:
+        driver.open()
+        first = len(server.sent_messages)
+        server.inject(Fault("corrupt", rate=rate))
+        for k in range(packets):
+            speed = 0.1 if (k // 50) % 2 else -0.1  # keep the arm moving
+            try:
+                fields = driver.exchange(uc.speedj_command((speed, -speed, 0, 0, 0, speed)))
+            except DeviceError as exc:  # no usable stream: the driver gives up, as it must
+                stopped = f"; stopped after {k} cycles: {exc.cause}"
+                break
+            if fields is not None:
+                got.append(fields)
+        with server.lock:
+            sent = list(server.sent_messages)[first:]
+            copies = server.faults.counts["corrupted_messages"]
+    finally:
+        driver.close()
+        server.stop()
+    truth = {m.time: packet_from_state(m, "study") for m in map(urp.decode_message, sent)}
+    wrong = material = 0
+    for fields in got:
+        right = truth.get(fields[-1])
+        if right is None or fields != right:
+            wrong += 1
+            material += right is None or any(
+                abs(a - b) > _UR_RESOLUTION.get(f.unit, 1e-4)
+                for f, a, b in zip(PACKET_FIELDS, fields, right))
+    st = driver.stats
+    what = f"1060-byte msgs x{streams} conn" + ("s" if streams > 1 else "")
+    note = (f"copies: {copies} of {len(sent) * streams} corrupted; driver: mismatched "
+            f"{st['mismatched']}, unconfirmed {st['unconfirmed']}, inconsistent "
+            f"{st['inconsistent']}, implausible {st['implausible']}, misframed "
+            f"{st['misframed']}, reconnects {st['reconnects']}; accepted with any difference "
+            f"{wrong}{stopped}")
+    return AtDriver("ur5", what, len(sent), copies, "no checksum", len(got), material, note)
+
+
+def ur_one_connection(rate: float, packets: int) -> AtDriver:
+    """:func:`ur_at_driver` with ``streams=1``: the consistency checks alone (for comparison)."""
+    return ur_at_driver(rate, packets, streams=1)
 
 
 #: what a UR5 reading can be off by and still be the same reading (encoder: about 1e-5 rad)
@@ -493,10 +514,10 @@ def part1(packets: int, rates: list[float]) -> int:
     bad = 0
     for rate in rates:
         print(f"  at {rate:g} flipped bits per byte:")
-        for fn in (dxl_at_driver, create2_at_driver, ur_at_driver):
+        for fn in (dxl_at_driver, create2_at_driver, ur_at_driver, ur_one_connection):
             r = fn(rate, packets)
             print_at_driver(r)
-            bad += r.corrupt_accepted > 0
+            bad += r.corrupt_accepted > 0 and fn is not ur_one_connection  # (for comparison)
     return bad
 
 

@@ -183,6 +183,7 @@ class UR5Server:
         history: int = HISTORY,
         faults: Sequence[Fault] = (),
         seed: int = 0,
+        record_messages: int = 0,
     ):
         if host not in LOOPBACK:
             raise ValueError(f"the simulator listens on loopback only (127.0.0.1 or ::1), not "
@@ -213,6 +214,10 @@ class UR5Server:
         #: ``(monotonic arrival time, script, connection)`` of the newest ``history`` accepted
         #: lines; ``connection`` numbers the real-time connections from 1 in accepting order
         self.received: deque[tuple[float, urp.Script, int]] = deque(maxlen=history)
+        #: the newest ``record_messages`` real-time messages as built, before any link fault
+        #: (the fault benchmark pairs what the driver accepted with them by controller time)
+        self.sent_messages: deque[bytes] | None = (
+            deque(maxlen=record_messages) if record_messages else None)
         #: the exception that ended the server thread, if one did (the stream then stops)
         self.error: BaseException | None = None
         self.ports: tuple[int, int] | None = None
@@ -382,6 +387,8 @@ class UR5Server:
         if rt_clients:
             now = monotonic()
             self.slots.append((now, len(scripts)))
+            if self.sent_messages is not None:
+                self.sent_messages.append(msg)
             self._stream(rt_clients, msg, now)
         else:
             self._held = []  # held for connections that are gone

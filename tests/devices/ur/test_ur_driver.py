@@ -658,6 +658,21 @@ def test_device_make_driver_reaches_the_server(serve):
         driver.close()
 
 
+@pytest.mark.parametrize("streams", [1, 3])
+def test_the_task_files_streams_sets_the_connections(serve, streams):
+    server = serve()
+    params = UR5Params(host="127.0.0.1", port=server.ports[0], dashboard_port=server.ports[1],
+                       streams=streams)
+    driver = UR5(params, name="ur5").make_driver()
+    try:
+        driver.open()
+        assert sum(driver.exchange(HOLD) is not None for _ in range(5)) == 5
+        assert server.connections["realtime"] == streams
+        assert {n for _, _, n in server.received} == {1}
+    finally:
+        driver.close()
+
+
 def _exchange_in_child(driver: UR5Driver, out) -> None:
     driver.open()
     try:

@@ -19,6 +19,8 @@ from taskforge.devices.ur.stream import (
     StreamReceiver,
     confirmed_fields,
 )
+from taskforge.errors import ProtocolError
+from taskforge.testing.fuzz import mutate_pieces
 
 PERIOD = 0.008
 STREAM = moving_arm_stream(400)  # a moving arm: speedj, movej, servoj and stopj phases
@@ -202,8 +204,42 @@ def test_corrupt_copies_are_never_passed_on(seed, rate, streams, both):
         for k, data in enumerate(parts):
             try:
                 got += rx.feed(k, data)
-            except Exception as exc:  # only the declared error: the driver reconnects
-                assert type(exc).__name__ == "ProtocolError"
+            except ProtocolError:  # only the declared error: the driver reconnects
                 rx.reset()
+    for s in got:
+        assert confirmed_fields(s) == confirmed_fields(TRUTH[s.time])
+
+
+@st.composite
+def two_mutated_connections(draw):
+    """Copies of one stretch of the stream on two connections, each damaged on its own by
+    :func:`~taskforge.testing.fuzz.mutate_pieces` (bit flips and replaced bytes, and also what
+    TCP never does: inserted, deleted or duplicated bytes, truncation, noise)."""
+    start = draw(st.integers(0, len(STREAM) - 40))
+    stretch = STREAM[start:start + draw(st.integers(2, 40))]
+    copies = []
+    for _ in range(2):
+        pieces = [[m, m] for m in stretch]
+        if draw(st.booleans()):
+            mutate_pieces(draw, pieces, st.binary(min_size=1, max_size=60))
+        copies.append(b"".join(p for p, _ in pieces))
+    cuts = [sorted(draw(st.lists(st.integers(0, len(c)), max_size=6))) for c in copies]
+    return copies, cuts
+
+
+@settings(max_examples=150, deadline=None)
+@given(two_mutated_connections())
+def test_mutated_connections_raise_only_the_declared_error_and_pass_nothing_corrupt(case):
+    copies, cuts = case
+    rx = StreamReceiver(2)
+    chunks = [[c[a:b] for a, b in zip([0, *cut], [*cut, len(c)])] for c, cut in zip(copies, cuts)]
+    got = []
+    for k in range(max(map(len, chunks))):
+        for source in (0, 1):
+            if k < len(chunks[source]):
+                try:
+                    got += rx.feed(source, chunks[source][k])
+                except ProtocolError:  # declared: the driver reconnects both
+                    rx.reset()
     for s in got:
         assert confirmed_fields(s) == confirmed_fields(TRUTH[s.time])
