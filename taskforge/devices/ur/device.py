@@ -133,9 +133,10 @@ class UR5Params(DeviceParams):
     """No message for this long (about 30 of the CB3's) counts as a lost stream: reconnect."""
     streams: int = param(2, ge=1, le=3)
     """Connections to the real-time port. The stream has no checksum: with 2 (or 3), a message
-    is acted on only when the copies of two connections agree on every field read, so a
-    corrupt byte is never passed on. 1 relies on the consistency checks alone (a corrupt
-    message may pass, off by about a milliradian)."""
+    is acted on only when the copies of every connection agree on every field read, so a
+    corruption on one link is never passed on (3: the same corruption would have to hit three
+    links; fewer messages survive a bad link). 1 relies on the consistency checks alone (a
+    corrupt message may pass, off by about a milliradian)."""
     speedj_accel: float = param(1.4, gt=0.0, le=40.0, unit="rad/s^2")
     speedj_time_s: float | None = param(None, gt=0.0, le=1.0, unit="s")
     """speedj's t (default: the read-write cycle, as the study)."""

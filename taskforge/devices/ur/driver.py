@@ -7,7 +7,7 @@ keeps score and applies the protective-stop policy.
 
 Connections: ``streams`` (default 2) connections to the real-time port, the first of which
 carries every program line; the others only read. A message is acted on once the copies of
-``streams`` connections (two of three with 3) agree on every field the driver reads, and it is
+all ``streams`` connections agree on every field the driver reads, and it is
 consistent with the stream (:mod:`taskforge.devices.ur.stream`: the stream has no checksum, and
 the copies are the redundancy it lacks). ``streams=1`` relies on the consistency checks alone,
 which bound what a corrupt message may be off by (about a milliradian) but cannot exclude it.

@@ -7,10 +7,11 @@ applied in this order by :class:`StreamReceiver`:
 
 1. **Copies** (:class:`CopyVote`): the controller sends every message to every client of port
    30003, so the driver opens ``streams`` connections (default 2) and a message counts only
-   when ``quorum`` of them carried it with identical :data:`CONFIRMED_FIELDS` (everything the
-   driver reads: the packet's fields, the modes, the inputs, the time). Corruption on one
-   connection cannot turn into the same bytes on another, so a corrupt message is never
-   confirmed; it is dropped and counted (``mismatched``, ``unconfirmed``). This is the
+   when every one of them carried it with identical :data:`CONFIRMED_FIELDS` (everything the
+   driver reads: the packet's fields, the modes, the inputs, the time). A corruption on one
+   connection cannot turn into the same bytes on another, so it is never confirmed; it is
+   dropped and counted (``mismatched``, ``unconfirmed``). Only the same corruption on every
+   connection could pass (:class:`CopyVote` gives the odds). This is the
    redundancy the format lacks; no library does it for a UR stream, hence it is written here.
 2. **Consistency** (:class:`StreamCheck`): a confirmed message must also be consistent in itself
    and follow the stream (actual against target, positions against speeds, whole stream
@@ -288,7 +289,8 @@ class _Ballot:
 
 
 class CopyVote:
-    """Confirm each real-time message by identical copies from ``copies`` connections.
+    """Confirm each real-time message by identical copies from ``copies`` connections (all of
+    them by default: ``quorum`` lower trades strength for availability, see below).
 
     :meth:`add` takes one framed message of connection ``source`` (or the
     :class:`~taskforge.devices.ur.protocol.Refused` mark of one its framer dropped) and returns
@@ -302,12 +304,21 @@ class CopyVote:
     newer message is confirmed, or pushed out of the ``window`` of pending messages).
     :meth:`take_refused` returns the number given up since its last call (the stream check
     counts them as received, not lost); ``last_refused`` says why the latest was.
+
+    What it guarantees: a message is passed on only if ``quorum`` connections delivered the same
+    values in every field read. A corruption on fewer than ``quorum`` connections, or different
+    corruptions on several, is never passed on. Only the *same* corruption on ``quorum``
+    independent links could be, which for a flipped bit takes the same bit of the same byte:
+    with ``B`` bytes read (about 300) and ``r`` flipped bits per byte, about ``B r^2 / 8`` per
+    message for two copies (``r = 1e-3``, a link that loses half its messages to corruption:
+    2e-5; ``r = 1e-6``: 4e-11), and the consistency check that follows refuses the flips of
+    large effect.
     """
 
     def __init__(self, copies: int, quorum: int | None = None, window: int = 32):
         if copies < 1:
             raise ValueError(f"copies must be >= 1, not {copies}")
-        quorum = min(2, copies) if quorum is None else quorum
+        quorum = copies if quorum is None else quorum
         if not 1 <= quorum <= copies:
             raise ValueError(f"quorum must be in 1..{copies}, not {quorum}")
         self.copies, self.quorum, self.window = copies, quorum, window
@@ -320,6 +331,7 @@ class CopyVote:
         self._ballots: OrderedDict[float, _Ballot] = OrderedDict()
         self._refused = 0
         self._newest = -math.inf  # the time of the newest message confirmed
+        self._joined: dict[int, float] = {}  # source -> the time of its first message
 
     def take_refused(self) -> int:
         n, self._refused = self._refused, 0
@@ -333,6 +345,8 @@ class CopyVote:
                 return None
             self.confirmed += 1
             return msg
+        if math.isfinite(msg.time):
+            self._joined.setdefault(source, msg.time)
         ballot = self._ballots.get(msg.time)
         if ballot is None:
             if not math.isfinite(msg.time) or msg.time <= self._newest:
@@ -377,9 +391,15 @@ class CopyVote:
                 self._decide(key, ballot, "unconfirmed")
 
     def _decide(self, key: float, ballot: _Ballot, counter: str) -> None:
-        """Give ``ballot`` up, counted in ``counter`` (``implausible`` if a copy was)."""
+        """Give ``ballot`` up, counted in ``counter`` (``implausible`` if a copy was); not
+        counted if it was sent before enough connections were there to confirm it (the
+        controller's tick between the driver's connects)."""
         ballot.done = True
         came = len(ballot.copies)
+        there = sum(self._joined.get(k, math.inf) <= key for k in range(self.copies)
+                    if k not in ballot.copies)
+        if counter == "unconfirmed" and came + there < self.quorum:
+            return
         if None in ballot.copies.values():
             n = sum(v is None for v in ballot.copies.values())
             copies = "a copy" if n == 1 else f"{n} copies"

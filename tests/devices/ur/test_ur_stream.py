@@ -3,6 +3,7 @@ confirmed by a vote across connections, then the stream's consistency check."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import struct
 
@@ -67,11 +68,13 @@ def test_copies_that_differ_only_in_a_field_nobody_reads_are_confirmed():
 
 def test_a_copy_missing_is_given_up_when_a_newer_message_is_confirmed():
     vote = CopyVote(2)
+    vote.add(0, state(0))
+    vote.add(1, state(0))
     vote.add(0, state(1))  # its copy on connection 1 never comes
     vote.add(0, state(2))
     assert vote.add(1, state(2)) == state(2)
     assert vote.unconfirmed == 1 and vote.take_refused() == 1
-    assert vote.add(1, state(1)) is None and vote.confirmed == 1  # too late: decided
+    assert vote.add(1, state(1)) is None and vote.confirmed == 2  # too late: decided
 
 
 def test_a_copy_its_framer_refused_is_counted_as_implausible_with_the_reason():
@@ -82,8 +85,17 @@ def test_a_copy_its_framer_refused_is_counted_as_implausible_with_the_reason():
     assert vote.add(1, state(1)) is None and vote.implausible == 1
 
 
+def test_a_message_sent_before_the_second_connection_was_made_is_not_counted():
+    vote = CopyVote(2)
+    vote.add(0, state(1))  # the controller ticked between the driver's two connects
+    vote.add(0, state(2))
+    assert vote.add(1, state(2)) == state(2)
+    assert vote.unconfirmed == 0 and vote.take_refused() == 0
+
+
 def test_a_corrupt_time_is_a_message_of_its_own_and_never_confirmed():
     vote = CopyVote(2)
+    assert vote.add(1, state(0)) is None  # connection 1 is there
     assert vote.add(0, state(1)) is None
     assert vote.add(1, dataclasses.replace(state(1), time=PERIOD + 1e-12)) is None
     assert vote.confirmed == 0
@@ -93,8 +105,15 @@ def test_a_corrupt_time_is_a_message_of_its_own_and_never_confirmed():
     assert vote.add(0, state(0)) is None and vote.unconfirmed == 2  # older: ignored
 
 
-def test_two_of_three_confirm_and_the_odd_copy_changes_nothing():
+def test_by_default_every_copy_must_agree():
     vote = CopyVote(3)
+    vote.add(0, state(1))
+    assert vote.add(1, state(1)) is None  # two of three are not enough
+    assert vote.add(2, state(1)) == state(1)
+
+
+def test_two_of_three_confirm_and_the_odd_copy_changes_nothing():
+    vote = CopyVote(3, quorum=2)
     odd = state(1, safety_mode=3)
     assert vote.add(2, odd) is None and vote.add(0, state(1)) is None
     assert vote.add(1, state(1)) == state(1)
@@ -102,7 +121,7 @@ def test_two_of_three_confirm_and_the_odd_copy_changes_nothing():
 
 
 def test_three_copies_that_all_differ_are_refused_as_soon_as_no_quorum_is_left():
-    vote = CopyVote(3)
+    vote = CopyVote(3, quorum=2)
     vote.add(0, state(1, safety_mode=1))
     vote.add(1, state(1, safety_mode=3))
     assert vote.mismatched == 0  # a third copy could still agree with one of them
@@ -111,7 +130,7 @@ def test_three_copies_that_all_differ_are_refused_as_soon_as_no_quorum_is_left()
 
 
 def test_a_refused_copy_among_three_leaves_a_quorum_of_the_others():
-    vote = CopyVote(3)
+    vote = CopyVote(3, quorum=2)
     vote.add(0, refused(1))
     vote.add(1, state(1))
     assert vote.add(2, state(1)) == state(1)
@@ -119,8 +138,9 @@ def test_a_refused_copy_among_three_leaves_a_quorum_of_the_others():
 
 def test_the_pending_window_is_bounded():
     vote = CopyVote(2, window=4)
+    vote.add(1, state(0))
     for k in range(1, 11):
-        vote.add(0, state(k))  # connection 1 never delivers
+        vote.add(0, state(k))  # connection 1 delivers nothing more
     assert len(vote._ballots) == 4 and vote.unconfirmed == 6
 
 
@@ -188,15 +208,17 @@ def test_a_message_missing_on_one_connection_is_unconfirmed_not_lost():
 
 @settings(max_examples=60, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), rate=st.sampled_from([1e-4, 1e-3, 1e-2]),
-       streams=st.sampled_from([2, 3]), both=st.booleans())
-def test_corrupt_copies_are_never_passed_on(seed, rate, streams, both):
-    """Independent bit flips on every connection (or all but the first): every message the
-    receiver accepts has exactly the controller's values in every field read."""
+       streams=st.sampled_from([2, 3]), clean=st.booleans())
+def test_corrupt_copies_are_never_passed_on(seed, rate, streams, clean):
+    """Independent bit flips on every connection (or all but a clean first one). With a clean
+    copy, every message accepted has exactly the controller's values in every field read;
+    without, a message is accepted only if it came identically on every connection (the same
+    flip on every link: CopyVote's docstring gives the odds)."""
     injectors = [FaultInjector([Fault("corrupt", rate=rate)], seed=seed + k)
                  for k in range(streams)]
     for inj in injectors:
         inj.arm(0.0)
-    copies = [[m if (k == 0 and not both) else injectors[k].garble(m, 1.0) for m in STREAM]
+    copies = [[m if (k == 0 and clean) else injectors[k].garble(m, 1.0) for m in STREAM]
               for k in range(streams)]
     rx = StreamReceiver(streams)
     got = []
@@ -206,8 +228,17 @@ def test_corrupt_copies_are_never_passed_on(seed, rate, streams, both):
                 got += rx.feed(k, data)
             except ProtocolError:  # only the declared error: the driver reconnects
                 rx.reset()
+    sent = {}
+    for k in range(streams):
+        for m in copies[k]:
+            with contextlib.suppress(ProtocolError):
+                sent.setdefault(urp.decode_message(m).time, []).append(m)
     for s in got:
-        assert confirmed_fields(s) == confirmed_fields(TRUTH[s.time])
+        if clean:
+            assert confirmed_fields(s) == confirmed_fields(TRUTH[s.time])
+        elif confirmed_fields(s) != confirmed_fields(TRUTH[s.time]):
+            same = {confirmed_fields(urp.decode_message(m)) for m in sent[s.time]}
+            assert same == {confirmed_fields(s)}, "a corrupt message that was not on every link"
 
 
 @st.composite
@@ -217,20 +248,23 @@ def two_mutated_connections(draw):
     TCP never does: inserted, deleted or duplicated bytes, truncation, noise)."""
     start = draw(st.integers(0, len(STREAM) - 40))
     stretch = STREAM[start:start + draw(st.integers(2, 40))]
+    damaged = draw(st.sampled_from([(0,), (1,), (0, 1)]))
     copies = []
-    for _ in range(2):
+    for k in range(2):
         pieces = [[m, m] for m in stretch]
-        if draw(st.booleans()):
+        if k in damaged:
             mutate_pieces(draw, pieces, st.binary(min_size=1, max_size=60))
         copies.append(b"".join(p for p, _ in pieces))
     cuts = [sorted(draw(st.lists(st.integers(0, len(c)), max_size=6))) for c in copies]
-    return copies, cuts
+    return copies, cuts, len(damaged) == 1
 
 
 @settings(max_examples=150, deadline=None)
 @given(two_mutated_connections())
 def test_mutated_connections_raise_only_the_declared_error_and_pass_nothing_corrupt(case):
-    copies, cuts = case
+    """Only ProtocolError, and with one connection intact nothing corrupt (with both damaged,
+    hypothesis can draw the same damage twice: the one thing copies cannot see)."""
+    copies, cuts, one_intact = case
     rx = StreamReceiver(2)
     chunks = [[c[a:b] for a, b in zip([0, *cut], [*cut, len(c)])] for c, cut in zip(copies, cuts)]
     got = []
@@ -242,4 +276,4 @@ def test_mutated_connections_raise_only_the_declared_error_and_pass_nothing_corr
                 except ProtocolError:  # declared: the driver reconnects both
                     rx.reset()
     for s in got:
-        assert confirmed_fields(s) == confirmed_fields(TRUTH[s.time])
+        assert not one_intact or confirmed_fields(s) == confirmed_fields(TRUTH[s.time])
