@@ -143,6 +143,10 @@ class UR5Driver(Driver):
             for k in range(1, self._rx.streams):
                 self._mirrors.append(self._open_one(k))
                 self._poller.register(self._mirrors[-1], select.POLLIN)
+        except OSError as exc:  # the first stopj could not be sent (a reset connection)
+            self._close_socket()
+            raise DeviceError(self.port, f"connected, but the first stopj failed: "
+                              f"{_describe(exc)}") from exc
         except DeviceError:
             self._close_socket()
             raise

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import struct
 from collections import OrderedDict
 
 from taskforge.devices.ur import kinematics as kin
@@ -214,8 +215,8 @@ class StreamCheck:
             self._cand_seen += 1
             return why
         ref = self._ref
-        if ref is None:
-            self._ref = state
+        if ref is None:  # the first reference: what was refused before it is not between two
+            self._ref, self._seen, self._cand_seen = state, 0, 0
             return None
         why, held = self._follows(ref, state)
         if why is None:
@@ -276,15 +277,27 @@ CONFIRMED_FIELDS = ("size", "time", "q_actual", "qd_actual", "q_target", "qd_tar
                     "tool_vector", "safety_mode", "robot_mode", "speed_scaling", "digital_inputs")
 
 
-def confirmed_fields(state: urp.RTState) -> tuple:
-    """The values of :data:`CONFIRMED_FIELDS` (two copies agree when these are equal)."""
-    return tuple(getattr(state, name) for name in CONFIRMED_FIELDS)
+def confirmed_fields(state: urp.RTState) -> bytes:
+    """The bit patterns of :data:`CONFIRMED_FIELDS` (two copies agree when these are equal:
+    bits, not values, so that a flipped sign of a 0.0 is a difference)."""
+    values: list[float] = []
+    for name in CONFIRMED_FIELDS:
+        v = getattr(state, name)
+        values.extend(v) if isinstance(v, tuple) else values.append(v)
+    return struct.pack(f">{len(values)}d", *values)
+
+
+def _key(time: float) -> bytes:
+    return _TIME.pack(time)
+
+
+_TIME = struct.Struct(">d")
 
 
 @dataclasses.dataclass
 class _Ballot:
-    copies: dict[int, tuple | None] = dataclasses.field(default_factory=dict)  # None: refused
-    done: bool = False
+    time: float
+    copies: dict[int, bytes | None] = dataclasses.field(default_factory=dict)  # None: refused
     why: str = ""  # why a framer refused a copy (the latest)
 
 
@@ -295,18 +308,23 @@ class CopyVote:
     :meth:`add` takes one framed message of connection ``source`` (or the
     :class:`~taskforge.devices.ur.protocol.Refused` mark of one its framer dropped) and returns
     it once ``quorum`` connections delivered it with equal :func:`confirmed_fields`, else None.
-    Messages are keyed by their controller time; a copy whose time field is corrupt has a key
-    of its own and is never confirmed (one not after the newest confirmed time is ignored).
+    Messages are keyed by the bits of their controller time; a copy whose time field is
+    corrupt has a key of its own and is never confirmed (one not after the newest confirmed
+    time is ignored).
 
-    Each message given up is counted once, however many copies it had: ``implausible`` if a
-    framer dropped one of its copies, else ``mismatched`` if every connection delivered one and
-    they disagree, else ``unconfirmed`` (a copy missing, or with a corrupt time: given up when a
-    newer message is confirmed, or pushed out of the ``window`` of pending messages).
+    Messages given up are counted once, however many copies they had: when a confirmation
+    gives up the pending messages before it, they count as many as the most copies any one
+    connection gave among them (a copy with a corrupt time is not a message more).
+    ``implausible`` if a framer dropped a copy, else ``mismatched`` if every connection
+    delivered one and they disagree, else ``unconfirmed`` (a copy missing or with a corrupt
+    time, from a connection that had already joined the vote; a message sent before a
+    connection was made is not counted). ``window`` bounds the pending messages (a stalled
+    connection: 512 is 4 s at 125 Hz, 1 s at 500 Hz, beyond any ``silence_s``).
     :meth:`take_refused` returns the number given up since its last call (the stream check
     counts them as received, not lost); ``last_refused`` says why the latest was.
 
     What it guarantees: a message is passed on only if ``quorum`` connections delivered the same
-    values in every field read. A corruption on fewer than ``quorum`` connections, or different
+    bits in every field read. A corruption on fewer than ``quorum`` connections, or different
     corruptions on several, is never passed on. Only the *same* corruption on ``quorum``
     independent links could be, which for a flipped bit takes the same bit of the same byte:
     with ``B`` bytes read (about 300) and ``r`` flipped bits per byte, about ``B r^2 / 8`` per
@@ -315,7 +333,7 @@ class CopyVote:
     large effect.
     """
 
-    def __init__(self, copies: int, quorum: int | None = None, window: int = 32):
+    def __init__(self, copies: int, quorum: int | None = None, window: int = 512):
         if copies < 1:
             raise ValueError(f"copies must be >= 1, not {copies}")
         quorum = copies if quorum is None else quorum
@@ -328,10 +346,11 @@ class CopyVote:
 
     def reset(self) -> None:
         """New connections: nothing pending."""
-        self._ballots: OrderedDict[float, _Ballot] = OrderedDict()
+        self._pending: OrderedDict[bytes, _Ballot] = OrderedDict()
+        self._decided: OrderedDict[bytes, None] = OrderedDict()  # recent keys, for late copies
         self._refused = 0
         self._newest = -math.inf  # the time of the newest message confirmed
-        self._joined: dict[int, float] = {}  # source -> the time of its first message
+        self._joined: dict[int, float] = {}  # source -> the time of its first confirmed copy
 
     def take_refused(self) -> int:
         n, self._refused = self._refused, 0
@@ -341,34 +360,41 @@ class CopyVote:
         refused = isinstance(msg, urp.Refused)
         if self.copies == 1:
             if refused:
-                self._refuse("implausible", msg.why)
+                self._count({"implausible": 1}, msg.why)
                 return None
             self.confirmed += 1
             return msg
-        if math.isfinite(msg.time):
-            self._joined.setdefault(source, msg.time)
-        ballot = self._ballots.get(msg.time)
+        key = _key(msg.time)
+        if key in self._decided:
+            return None  # a late copy of a decided message: nothing to decide
+        ballot = self._pending.get(key)
         if ballot is None:
             if not math.isfinite(msg.time) or msg.time <= self._newest:
                 return None  # a corrupt time (it could not be confirmed any more): which
                 # message this was is unknown, and its other copies' ballot counts it
-            ballot = self._ballots[msg.time] = _Ballot()
+            ballot = self._pending[key] = _Ballot(msg.time)
             self._trim()
-        if ballot.done or source in ballot.copies:
-            return None  # a late copy of a decided message (or a repeat): nothing to decide
+        if source in ballot.copies:
+            return None  # a repeat
         value = None if refused else confirmed_fields(msg)
         ballot.copies[source] = value
         if refused:
             ballot.why = msg.why
         if value is not None and sum(v == value for v in ballot.copies.values()) >= self.quorum:
-            ballot.done = True
-            self.confirmed += 1
-            self._newest = msg.time
-            self._give_up_before(msg.time)
+            self._confirm(key, ballot)
             return msg
         if len(ballot.copies) == self.copies or not self._reachable(ballot):
-            self._decide(msg.time, ballot, "mismatched")
+            self._give_up([(key, ballot)], "mismatched")
         return None
+
+    def _confirm(self, key: bytes, ballot: _Ballot) -> None:
+        self.confirmed += 1
+        self._newest = ballot.time
+        for k in ballot.copies:
+            self._joined.setdefault(k, ballot.time)
+        self._settle(key)
+        self._give_up([(k, b) for k, b in self._pending.items() if b.time < ballot.time],
+                      "unconfirmed")
 
     def _reachable(self, ballot: _Ballot) -> bool:
         """Whether the copies still to come could make a quorum with one already there."""
@@ -377,43 +403,55 @@ class CopyVote:
         best = max((sum(v == w for w in values) for v in values), default=0)
         return best + left >= self.quorum
 
-    def _give_up_before(self, time: float) -> None:
-        """A message was confirmed: the pending ones of an earlier time will not be. Decided
-        ballots stay until the window pushes them out, so that a late copy of one is known."""
-        for key, ballot in self._ballots.items():
-            if key < time and not ballot.done:
-                self._decide(key, ballot, "unconfirmed")
-
     def _trim(self) -> None:
-        while len(self._ballots) > self.window:
-            key, ballot = self._ballots.popitem(last=False)
-            if not ballot.done:
-                self._decide(key, ballot, "unconfirmed")
+        while len(self._pending) > self.window:
+            self._give_up([next(iter(self._pending.items()))], "unconfirmed")
 
-    def _decide(self, key: float, ballot: _Ballot, counter: str) -> None:
-        """Give ``ballot`` up, counted in ``counter`` (``implausible`` if a copy was); not
-        counted if it was sent before enough connections were there to confirm it (the
-        controller's tick between the driver's connects)."""
-        ballot.done = True
-        came = len(ballot.copies)
-        there = sum(self._joined.get(k, math.inf) <= key for k in range(self.copies)
-                    if k not in ballot.copies)
-        if counter == "unconfirmed" and came + there < self.quorum:
+    def _give_up(self, ballots: list[tuple[bytes, _Ballot]], counter: str) -> None:
+        """Give ``ballots`` up: counted as many messages as the most copies one connection gave
+        among those that count (``counter``, or ``implausible`` for one with a refused copy);
+        an ``unconfirmed`` one is not counted if it was sent before enough connections had
+        joined to confirm it."""
+        counted, why = [], ""
+        for key, ballot in ballots:
+            self._settle(key)
+            kind, reason = self._kind(ballot, counter)
+            if kind is not None:
+                counted.append((kind, ballot))
+                why = f"the message of controller time {ballot.time:.6f} s: {reason}"
+        if not counted:
             return
+        n = max(sum(k in b.copies for _, b in counted) for k in range(self.copies))
+        bad = min(n, sum(kind == "implausible" for kind, _ in counted))
+        other = counted[-1][0] if counted[-1][0] != "implausible" else counter
+        self._count({"implausible": bad, other: n - bad}, why)
+
+    def _kind(self, ballot: _Ballot, counter: str) -> tuple[str | None, str]:
+        came = len(ballot.copies)
         if None in ballot.copies.values():
             n = sum(v is None for v in ballot.copies.values())
             copies = "a copy" if n == 1 else f"{n} copies"
-            counter, why = "implausible", f"{copies} refused ({ballot.why})"
-        elif counter == "mismatched":
-            why = f"its {came} copies differ"
-        else:
-            why = f"it came on {came} of {self.copies} connections"
-        self._refuse(counter, f"the message of controller time {key:.6f} s: {why}")
+            return "implausible", f"{copies} refused ({ballot.why})"
+        if counter == "mismatched":
+            return counter, f"its {came} copies differ"
+        there = sum(self._joined.get(k, math.inf) <= ballot.time for k in range(self.copies)
+                    if k not in ballot.copies)
+        if came + there < self.quorum:
+            return None, ""  # sent before the connections that would confirm it were made
+        return counter, f"it came on {came} of {self.copies} connections"
 
-    def _refuse(self, counter: str, why: str) -> None:
-        setattr(self, counter, getattr(self, counter) + 1)
-        self._refused += 1
-        self.last_refused = f"{counter}: {why}" if counter != "implausible" else why
+    def _settle(self, key: bytes) -> None:
+        self._pending.pop(key, None)
+        self._decided[key] = None
+        while len(self._decided) > self.window:
+            self._decided.popitem(last=False)
+
+    def _count(self, counts: dict[str, int], why: str) -> None:
+        for counter, n in counts.items():
+            if n:
+                setattr(self, counter, getattr(self, counter) + n)
+                self._refused += n
+                self.last_refused = f"{counter}: {why}" if counter != "implausible" else why
 
 
 class StreamReceiver:

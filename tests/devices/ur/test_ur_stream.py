@@ -95,14 +95,15 @@ def test_a_message_sent_before_the_second_connection_was_made_is_not_counted():
 
 def test_a_corrupt_time_is_a_message_of_its_own_and_never_confirmed():
     vote = CopyVote(2)
-    assert vote.add(1, state(0)) is None  # connection 1 is there
+    vote.add(0, state(0))
+    vote.add(1, state(0))  # both connections are there
     assert vote.add(0, state(1)) is None
     assert vote.add(1, dataclasses.replace(state(1), time=PERIOD + 1e-12)) is None
-    assert vote.confirmed == 0
+    assert vote.confirmed == 1
     assert vote.add(0, state(2)) is None and vote.add(1, state(2)) == state(2)
-    assert vote.unconfirmed == 2  # the two halves of message 1
+    assert vote.unconfirmed == 1  # one message, whatever its copies' times
     assert vote.add(0, dataclasses.replace(state(3), time=float("nan"))) is None  # ignored
-    assert vote.add(0, state(0)) is None and vote.unconfirmed == 2  # older: ignored
+    assert vote.add(0, state(0)) is None and vote.unconfirmed == 1  # older: ignored
 
 
 def test_by_default_every_copy_must_agree():
@@ -138,10 +139,11 @@ def test_a_refused_copy_among_three_leaves_a_quorum_of_the_others():
 
 def test_the_pending_window_is_bounded():
     vote = CopyVote(2, window=4)
+    vote.add(0, state(0))
     vote.add(1, state(0))
     for k in range(1, 11):
         vote.add(0, state(k))  # connection 1 delivers nothing more
-    assert len(vote._ballots) == 4 and vote.unconfirmed == 6
+    assert len(vote._pending) == 4 and vote.unconfirmed == 6
 
 
 def test_one_copy_is_its_own_confirmation():
