@@ -199,7 +199,8 @@ class UR5(Device):
     Params = UR5Params
     schedule = "streamed"
     #: the driver's fault-detection counters beyond the standard ones (driver.STAT_KEYS)
-    stat_keys = ("inconsistent", "mismatched", "unconfirmed", "misframed", "lost", "late")
+    stat_keys = ("inconsistent", "mismatched", "unconfirmed", "misframed", "lost", "late",
+                 "stall_stops")
     packet_fields = PACKET_FIELDS
     command_fields = (
         FieldSpec("mode", "enum", 0.0, 3.0, "0 speedj, 1 servoj, 2 movej, 3 stopj"),

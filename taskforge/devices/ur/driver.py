@@ -27,6 +27,12 @@ counts corrupt size fields (one message dropped each); ``lost`` counts the messa
 the controller's time steps that never arrived (a dropped message; not the refused ones),
 ``late`` the cycles that waited more than three stream periods for an accepted message (a
 stalled link), ``skipped`` the messages not acted on because a newer one had arrived.
+
+Stalls: a cycle that has waited three stream periods without an accepted message (the stream
+stalled, or every message was refused) sends stopj once (``stall_stops``) and waits on, up to
+``silence_s``: the arm holds rather than run on its last speedj until a fresh message arrives
+(the controller would end that speedj after its ``t`` and, for an arm still moving after
+``missing_command_s``, protective-stop it). The next accepted message's line moves it again.
 """
 
 from __future__ import annotations
@@ -56,6 +62,7 @@ STAT_KEYS = (
     "misframed",
     "lost",
     "late",
+    "stall_stops",
     "protocol_errors",
     "skipped",
     "timeouts",
@@ -241,8 +248,9 @@ class UR5Driver(Driver):
             raise DeviceError(self.port, "exchange() before open()")
         dropped = self.stats["implausible"]
         waiting = time.monotonic()
+        period = self._rx.check.period
         try:
-            state = self._receive()
+            state = self._receive(hold_after=None if period is None else _LATE_PERIODS * period)
         except ProtocolError as exc:  # an unknown message size: the stream cannot be framed
             self.stats["protocol_errors"] += 1
             self._reconnect(_describe(exc))
@@ -286,19 +294,33 @@ class UR5Driver(Driver):
             if not self._unlock():
                 self.stats["unlock_failures"] += 1
 
-    def _receive(self) -> urp.RTState | None:
-        """The newest accepted message (waiting up to ``silence_s`` for the first one)."""
+    def _receive(self, hold_after: float | None = None) -> urp.RTState | None:
+        """The newest accepted message (waiting up to ``silence_s`` for the first one; after
+        ``hold_after`` seconds without one, stopj once: the module docstring's stalls)."""
         socks = {s.fileno(): (k, s) for k, s in enumerate((self._sock, *self._mirrors))}
         newest = None
-        deadline = time.monotonic() + self.silence_s
+        start = time.monotonic()
+        deadline = start + self.silence_s
+        hold = math.inf if hold_after is None else start + hold_after
         while newest is None:
-            left = deadline - time.monotonic()
+            now = time.monotonic()
+            if now >= hold:
+                self._hold()
+                hold = math.inf
+            left = min(deadline, hold) - now
             ready = self._poller.poll(max(1, math.ceil(left * 1000))) if left > 0 else ()
-            if not ready:
+            if not ready and time.monotonic() >= deadline:
                 return None
             for fd, _ in ready:
                 newest = self._drain(*socks[fd], newest)
         return newest
+
+    def _hold(self) -> None:
+        """stopj on a stalled stream (never raises: a dead link is found by the wait)."""
+        self.stats["stall_stops"] += 1
+        self._writer.forget()  # a move cut by the stopj is sent again
+        with contextlib.suppress(OSError, ValueError):
+            self._send(self._stop_line)
 
     def _drain(self, k: int, sock: socket.socket,
                newest: urp.RTState | None) -> urp.RTState | None:

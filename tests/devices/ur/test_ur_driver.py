@@ -293,6 +293,37 @@ def test_a_late_cycle_acts_on_the_newest_message(serve, make_driver):
     assert server.commands == commands + 1
 
 
+def test_a_stalled_stream_gets_one_stopj_and_the_arm_holds(serve, make_driver):
+    """The stream stalls while the arm moves: after three stream periods without a message the
+    driver sends stopj (the arm stops at stopj's deceleration instead of running on and
+    protective-stopping for a missing command), then moves on once messages come again."""
+    server = serve()
+    driver = make_driver(server)
+    driver.open()
+    move = uc.speedj_command((0.3, 0, 0, 0, 0, 0))
+    run(driver, move, 60)  # the arm at 0.3 rad/s (above the missing-command threshold)
+    server.pause_stream(0.2)
+    paused = time.monotonic()
+    fields = driver.exchange(move)  # waits out the stall
+    assert fields is not None and driver.stats["stall_stops"] == 1
+    assert driver.stats["late"] == 1 and driver.stats["reconnects"] == 0
+    stops = [t - paused for t, s, _ in list(server.received) if s.kind == "stopj" and t > paused]
+    assert stops and stops[0] < 3 * 0.008 + 0.05, stops
+    with server.lock:
+        assert server.model.safety_mode == 1  # no protective stop
+    run(driver, move, 5)
+    assert lines(server)[-1].kind == "speedj"  # moving again
+
+
+def test_no_stopj_while_the_stream_flows(serve, make_driver):
+    server = serve()
+    driver = make_driver(server)
+    driver.open()
+    run(driver, uc.speedj_command((0.05, 0, 0, 0, 0, 0)), 100)
+    assert driver.stats["stall_stops"] == 0
+    assert [s.kind for s in lines(server)].count("stopj") == 1  # the one at open
+
+
 def test_an_implausible_message_is_dropped_and_counted(serve, make_driver):
     server = serve()
     driver = make_driver(server)
