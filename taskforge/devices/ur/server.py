@@ -43,8 +43,9 @@ every DeviceError text):
 * ``drop=RATE`` -- whole messages lost. The driver counts them in ``stats["lost"]`` (from the
   controller-time steps) and acts on the next message; the cycle goes on.
 * ``delay=LEN[/EVERY]`` -- messages held for the burst, then written together, in order
-  (``delayed_messages``). Within the driver's ``silence_s`` the cycle waits, counts
-  ``stats["late"]``, acts on the newest message and skips the stale ones (``skipped``); beyond
+  (``delayed_messages``). Within the driver's ``silence_s`` the cycle waits (after three stream
+  periods it sends stopj once: ``stall_stops``), counts ``stats["late"]``, acts on the newest
+  message and skips the stale ones (``skipped``); beyond
   it: ``timeouts``, a reconnection, and if that fails ``stream lost (no message for S s); N
   reconnection attempts failed (last: connected, but no real-time message within S s ...)``.
 * ``disconnect`` -- every real-time connection closed, the ports keep listening. The driver
