@@ -24,7 +24,10 @@ encoded for that stream. Columns:
 
 Rows ``ur-rt-content``, ``ur-script`` and ``create2-commands`` are formats without any integrity
 check (TCP's own checksum protects the UR lines; Open Interface commands have none): their
-``corrupt`` column is what no parser could tell from real data, shown for completeness.
+``corrupt`` column is what no parser could tell from real data, shown for completeness. Row
+``ur-rt-2-conns`` is what the UR5 driver does about it: two connections, each copy of a moving
+arm's stream damaged on its own, and a message yielded only if both copies agree (``intact``:
+messages intact on both; the row must have 0 corrupt).
 
 Exit status 1 if a parser raised anything but its declared errors, if a CRC-16 or Create 2
 stream reader let a corrupt packet through, or if the UR framer yielded a misframed message.
@@ -82,6 +85,8 @@ class Parser:
     shape: Callable[[object, list], bool] | None = None
     #: the format's checks are meant to let no corrupt packet through (exit status 1 if one does)
     strict: bool = False
+    #: runs one stream in its own way (instead of :func:`run_stream`)
+    run: Callable[[Parser, random.Random, Tally], None] | None = None
 
 
 @dataclass
@@ -362,6 +367,60 @@ def _ur(content: bool) -> Parser:
         frame_of=ur.encode_message, protect=4 if content else 0)
 
 
+def _ur_two_connections() -> Parser:
+    """The UR5 driver's receiver with its default two connections (``ur.stream``): each
+    connection carries its own copy of a stretch of a moving arm's stream, damaged on its own
+    (the first always, the second one time in two); a message may be yielded only if both
+    copies agree, so none may be corrupt."""
+    return Parser(name="ur-rt-2-conns", packets=lambda rng: [], new=lambda: None,
+                  feed=lambda r, b: [], rejects=lambda r: 0, declared=(ProtocolError,),
+                  header=b"\x00\x00\x04", mutations=(*MUTATIONS, "size_flip"), strict=True,
+                  run=_run_two_connections)
+
+
+_ARM: list[bytes] = []
+
+
+def _run_two_connections(parser: Parser, rng: random.Random, tally: Tally) -> None:
+    from taskforge.devices.ur.server import moving_arm_stream
+    from taskforge.devices.ur.stream import StreamReceiver, confirmed_fields
+
+    if not _ARM:
+        _ARM.extend(moving_arm_stream(600))
+    start = rng.randrange(len(_ARM) - 40)
+    stretch = [(m, ur.decode_message(m)) for m in _ARM[start:start + rng.randint(2, 40)]]
+    truth = {s.time: confirmed_fields(s) for _, s in stretch}
+    copies, intact = [], []
+    for k in range(2):
+        pieces = [[m, s] for m, s in stretch]
+        if k == 0 or rng.random() < 0.5:
+            for _ in range(rng.randint(1, 4)):
+                _mutate(rng, pieces, parser)
+        copies.append(_chunks(rng, b"".join(p[0] for p in pieces)))
+        intact.append({p[1].time for p in pieces if p[1] is not None})
+        tally.bytes += sum(map(len, copies[-1]))
+    tally.streams += 1
+    tally.encoded += len(stretch)
+    rx, got = StreamReceiver(2), []
+    try:
+        for i in range(max(map(len, copies))):
+            for k in (0, 1):
+                if i < len(copies[k]):
+                    got += rx.feed(k, copies[k][i])
+    except ProtocolError:  # declared: the stream cannot be framed, the driver reconnects
+        tally.declared += 1
+    except Exception as exc:  # exactly what is being counted
+        tally.other += 1
+        if len(tally.examples) < 3:
+            tally.examples.append(f"{type(exc).__name__}: {exc}")
+    tally.yielded += len(got)
+    tally.rejects += rx.stats["implausible"]
+    tally.corrupt += sum(truth.get(s.time) != confirmed_fields(s) for s in got)
+    both = intact[0] & intact[1]
+    tally.intact += len(both)
+    tally.lost += len(both - {s.time for s in got})
+
+
 _SCRIPTS = [
     lambda rng: ur.Script("speedj", [rng.uniform(-1, 1) for _ in range(6)], 1.4, t=0.008),
     lambda rng: ur.Script("servoj", [rng.uniform(-3, 3) for _ in range(6)], 0.0, t=0.008,
@@ -455,7 +514,7 @@ def parsers() -> list[Parser]:
     out = [_dxl1("status"), _dxl1("instruction"), _dxl1_servo()]
     if p2 is not None:
         out += [_dxl2("status"), _dxl2("instruction")]
-    out += [_ur(content=False), _ur(content=True), _ur_script(),
+    out += [_ur(content=False), _ur(content=True), _ur_two_connections(), _ur_script(),
             _create2(False), _create2(True), _create2_commands()]
     return out
 
@@ -495,7 +554,7 @@ def main(argv: list[str] | None = None) -> int:
         rng = random.Random(args.seed * 1000 + k)
         tally = Tally()
         for _ in range(args.streams):
-            run_stream(parser, rng, tally)
+            (parser.run or run_stream)(parser, rng, tally)
         rows.append(_row(parser, tally))
         failed |= tally.other > 0 or (parser.strict and tally.corrupt > 0)
         failed |= parser.name == "ur-rt-framing" and tally.off_boundary > 0

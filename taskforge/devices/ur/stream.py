@@ -62,6 +62,10 @@ class ConsistencyBounds:
     """Largest speed of the tool point between two messages."""
     slack_m: float = 2e-3
     """The tool point's distance from the flange (a rigid TCP offset) may change this much."""
+    accel_rad_s2: float = 15.0
+    """Largest joint acceleration (above the protective stop's braking). Over a step of several
+    stream periods (messages refused in between) a speed may change course; the speed checks
+    then allow what this acceleration can do within the step."""
     period_tolerance: float = 0.02
     """A time step is a whole number of stream periods within this fraction of a period."""
     max_gap_s: float = 1.0
@@ -105,21 +109,27 @@ def step_problem(prev: urp.RTState, state: urp.RTState, period: float | None,
     """Why ``state`` cannot follow ``prev`` on one stream (None if it can): the controller time
     advances by whole stream periods; over the step, each joint (actual and target) moved at a
     mean speed between its two reported speeds and its new speed is no farther from that mean
-    than its old one (within the slacks); the tool point moved at most ``tool_speed_m_s`` and
-    kept its distance from the flange."""
+    than its old one (within the slacks; over several periods, also within what
+    ``accel_rad_s2`` allows); the tool point moved at most ``tool_speed_m_s`` and kept its
+    distance from the flange."""
     dt = state.time - prev.time
     if not 0.0 < dt <= b.max_gap_s:
         return f"controller time went from {prev.time:.6f} s to {state.time:.6f} s"
     if period is not None and not _multiple(dt, period, b.period_tolerance):
         return (f"controller time step {dt * 1000:.4g} ms is not a whole number of stream "
                 f"periods ({period * 1000:.4g} ms)")
+    # one period: the speed changes little within it; several: it may change course (an
+    # accelerate-then-brake profile strays a dt/4 from the speeds at the ends, a dt/2 at most)
+    single = dt <= 1.5 * (period if period is not None else dt)
+    course = 0.0 if single else b.accel_rad_s2 * dt
     for name, q1, v1, q0, v0, slack_q, slack_v in (
         ("q_actual", state.q_actual, state.qd_actual, prev.q_actual, prev.qd_actual,
          b.slack_rad, b.slack_rad_s),
         ("q_target", state.q_target, state.qd_target, prev.q_target, prev.qd_target,
          b.target_slack_rad, b.target_slack_rad_s),
     ):
-        why = _joint_step(name, q1, v1, q0, v0, dt, slack_q / dt + slack_v, slack_v)
+        why = _joint_step(name, q1, v1, q0, v0, dt, slack_q / dt + slack_v + course / 4,
+                          slack_v + course / 2)
         if why is not None:
             return why
     return _tool_problem(prev, state, dt, b)

@@ -518,7 +518,8 @@ def test_detection_bounds_what_a_corrupt_message_can_pass_on(rate):
           f"worst |error|: " + ", ".join(f"{k} {v:.2g}" for k, v in w.items()))
     assert r["corrupted"] > 100 and r["dropped"] > 0
     assert w["q"] <= 3e-3 and w["qt"] <= 1e-3 and w["flange"] <= 5e-3 and w["tool"] <= 5e-3
-    assert w["qd"] <= 0.25 and w["qdt"] <= 0.05  # speed jumps of servoj loosen the bound
+    # speed jumps of servoj, and steps of several periods (accel_rad_s2), loosen the speed bound
+    assert w["qd"] <= 0.25 and w["qdt"] <= 0.1
     for name in ("safety_mode", "robot_mode", "speed_scaling", "digital_inputs"):
         assert w[name] == 0.0, name
     assert w["controller_time"] <= 0.02 * PERIOD

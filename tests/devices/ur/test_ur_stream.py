@@ -279,3 +279,21 @@ def test_mutated_connections_raise_only_the_declared_error_and_pass_nothing_corr
                     rx.reset()
     for s in got:
         assert not one_intact or confirmed_fields(s) == confirmed_fields(TRUTH[s.time])
+
+
+def _joint0(t: float, q: float, v: float) -> urp.RTState:
+    q6, v6 = (q, 0.0, 0.0, 0.0, 0.0, 0.0), (v, 0.0, 0.0, 0.0, 0.0, 0.0)
+    return urp.make_state(1060, time=t, q_actual=q6, q_target=q6, qd_actual=v6, qd_target=v6)
+
+
+def test_a_speed_may_change_course_over_several_periods_but_not_within_one():
+    """Seen with two connections at 0.1 % corruption: a step of 40 ms (messages refused in
+    between) over which the arm braked, stopped and started again was refused as corrupt."""
+    from taskforge.devices.ur.stream import ConsistencyBounds, step_problem
+
+    b = ConsistencyBounds()
+    before = _joint0(1.0, 0.0, -0.0672)
+    after = _joint0(1.040, -0.05424 * 0.040, -0.008)
+    assert step_problem(before, after, PERIOD, b) is None
+    one = _joint0(1.008, -0.05424 * 0.008, -0.008)  # the same change within one period
+    assert "does not fit its motion" in step_problem(before, one, PERIOD, b)
