@@ -12,7 +12,8 @@ for comparison and does not count toward the exit status.
 
 Part 2, each task through each fault (a whole ``taskforge run`` on the wall clock, in this
 process, with the device loop in its own process and the robot's server in a thread of this one).
-The fault begins ``--at`` seconds after the driver first talks to the server. Columns:
+The fault begins ``--at`` seconds after the driver first talks to the server; an episode
+longer than ``2 * --run-s`` (the Create 2 tasks') is cut to ``--run-s``. Columns:
 
 * ``corrupted``: messages the server corrupted; ``rejected``: packets the driver rejected and
   counted (checksum, framing, plausibility); ``lost``: timeouts, missed frames and the like;
@@ -408,7 +409,7 @@ def run_once(robot: Robot, task: str, fault: Fault | None, run_s: float, tmp: Pa
     with robot.serve([fault] if fault is not None else []) as server:
         overrides = [f"task={task}", "agent=random", "clock=wall", "seed=0", "progress=false",
                      "tensorboard=false", f"steps={_steps(task, run_s)}",
-                     *robot.overrides(server)]
+                     *_episode_cap(task, run_s), *robot.overrides(server)]
         prep = prepare(load_config(overrides))
         run_dir = tmp / f"{task}-{label}".replace("/", "_").replace("@", "_")
         # a fault can make every reset slow (a lifted Create 2 never docks): bound the run's
@@ -450,6 +451,17 @@ def run_once(robot: Robot, task: str, fault: Fault | None, run_s: float, tmp: Pa
     elif fault is not None:
         row.outcome += " (fault never began: the run ended first)"
     return row
+
+
+def _episode_cap(task: str, run_s: float) -> list[str]:
+    """An episode longer than ``2 * run_s`` (Create-Mover's 90 s, Create-Docker's 30 s) is cut
+    to ``run_s``: a run ends only at an episode's end, and one such episode would outlast the
+    benchmark's wall-time limit."""
+    from taskforge.config import load_task
+
+    if load_task(task).timing.episode > 2 * run_s:
+        return [f"task.timing.episode={run_s:g}"]
+    return []
 
 
 def _steps(task: str, run_s: float) -> int:

@@ -21,6 +21,7 @@ from typing import Any
 
 import serial
 from taskforge.devices.base import Command, Driver
+from taskforge.devices.usb_serial import check_latency
 from taskforge.errors import DeviceError
 
 from taskforge_dynamixel2 import control_table as ct
@@ -118,6 +119,7 @@ class DxlXDriver(Driver):
         """Open the port and put the servo in current control at zero current (idempotent)."""
         if self._serial is not None:
             return
+        check_latency(self.port, self.timeout_s)  # an FTDI adapter (U2D2) at its 16 ms default
         try:
             self._serial = serial.Serial(self.port, self.baud, timeout=self.timeout_s,
                                          write_timeout=max(0.1, self.timeout_s))

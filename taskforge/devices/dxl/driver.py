@@ -19,6 +19,7 @@ from taskforge.devices.dxl import control_table as ct
 from taskforge.devices.dxl import protocol as p1
 from taskforge.devices.dxl import units
 from taskforge.devices.dxl.plausibility import BlockChecker
+from taskforge.devices.usb_serial import check_latency
 from taskforge.errors import DeviceError
 
 MODEL_MX64 = 310
@@ -125,6 +126,7 @@ class DxlDriver(Driver):
         """Open the port and put the servo in torque control mode at zero torque (idempotent)."""
         if self._serial is not None:
             return
+        check_latency(self.port, self.timeout_s)  # an FTDI adapter at its 16 ms default
         try:
             self._serial = serial.Serial(
                 self.port, self.baud, timeout=self.timeout_s, write_timeout=max(0.1, self.timeout_s)
