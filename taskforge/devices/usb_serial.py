@@ -41,8 +41,9 @@ def check_latency(port: str, timeout_s: float, root: Path | None = None) -> int 
     ms = latency_timer_ms(port, root)
     if ms is not None and ms / 1000.0 > timeout_s / 2:
         path = root / os.path.basename(os.path.realpath(port)) / "latency_timer"
+        fix = (f"set it to 1 ms with `echo 1 | sudo tee {path}`, and for good with the udev "
+               f"rule {UDEV_RULE}") if ms > 1 else "raise the reply timeout to 2 ms or more"
         raise DeviceError(port, f"the USB adapter's latency timer is {ms} ms, too slow for the "
                           f"reply timeout of {timeout_s * 1000:g} ms (replies would arrive up "
-                          f"to {ms} ms late): set it to 1 ms with `echo 1 | sudo tee {path}`, "
-                          f"and for good with the udev rule {UDEV_RULE}")
+                          f"to {ms} ms late): {fix}")
     return ms

@@ -122,11 +122,24 @@ class DxlDriver(Driver):
         return self._serial is not None
 
     # -- lifecycle ----------------------------------------------------------------------------
+    #: :meth:`open` refuses a USB adapter too slow for the reply timeout (not in :meth:`rescue`)
+    _check_adapter = True
+
+    def rescue(self) -> None:
+        """The base rescue (open, safe command, close) without the adapter check: a slow
+        adapter only delays the replies, and the safe WRITE must still go out."""
+        self._check_adapter = False
+        try:
+            super().rescue()
+        finally:
+            del self._check_adapter
+
     def open(self) -> None:
         """Open the port and put the servo in torque control mode at zero torque (idempotent)."""
         if self._serial is not None:
             return
-        check_latency(self.port, self.timeout_s)  # an FTDI adapter at its 16 ms default
+        if self._check_adapter:  # an FTDI adapter at its 16 ms default
+            check_latency(self.port, self.timeout_s)
         try:
             self._serial = serial.Serial(
                 self.port, self.baud, timeout=self.timeout_s, write_timeout=max(0.1, self.timeout_s)

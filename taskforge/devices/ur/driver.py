@@ -29,10 +29,12 @@ the controller's time steps that never arrived (a dropped message; not the refus
 stalled link), ``skipped`` the messages not acted on because a newer one had arrived.
 
 Stalls: a cycle that has waited three stream periods without an accepted message (the stream
-stalled, or every message was refused) sends stopj once (``stall_stops``) and waits on, up to
-``silence_s``: the arm holds rather than run on its last speedj until a fresh message arrives
-(the controller would end that speedj after its ``t`` and, for an arm still moving after
-``missing_command_s``, protective-stop it). The next accepted message's line moves it again.
+stalled, or every message was refused) while the last line sent was a speedj or servoj sends
+stopj once (``stall_stops``) and waits on, up to ``silence_s``: the arm holds rather than run
+on its last speedj until a fresh message arrives (the controller would end that speedj after
+its ``t`` and, for an arm still moving after ``missing_command_s``, protective-stop it). The
+next accepted message's line moves it again. A movej runs on its own (it needs no fresh line)
+and is never cut. A stall stopj that fails is a failed write: the driver reconnects.
 """
 
 from __future__ import annotations
@@ -123,6 +125,7 @@ class UR5Driver(Driver):
         self._writer = uc.ScriptWriter(settings)
         self._monitor = uc.SafetyMonitor(policy, self.port)
         self._stop_line = urp.stopj(settings.stopj_accel).encode()
+        self._streaming = False  # the last line sent was a speedj or servoj (module doc: stalls)
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
@@ -144,6 +147,7 @@ class UR5Driver(Driver):
         self._poller.register(self._sock, select.POLLIN)
         self._rx.reset()
         self._writer.forget()
+        self._streaming = False  # its first line is stopj
         before = self.stats["implausible"]
         try:
             self._send(self._stop_line)
@@ -277,6 +281,7 @@ class UR5Driver(Driver):
                 self._reconnect(f"send failed: {_why(exc)}")
             else:
                 self.stats["commands"] += 1
+                self._streaming = script.kind in ("speedj", "servoj")
         return packet_from_state(state, self.frame)
 
     def _apply_policy(self, state: urp.RTState) -> None:
@@ -305,8 +310,9 @@ class UR5Driver(Driver):
         while newest is None:
             now = time.monotonic()
             if now >= hold:
-                self._hold()
                 hold = math.inf
+                if self._streaming:
+                    self._hold()
             left = min(deadline, hold) - now
             ready = self._poller.poll(max(1, math.ceil(left * 1000))) if left > 0 else ()
             if not ready and time.monotonic() >= deadline:
@@ -316,11 +322,11 @@ class UR5Driver(Driver):
         return newest
 
     def _hold(self) -> None:
-        """stopj on a stalled stream (never raises: a dead link is found by the wait)."""
+        """stopj on a stalled stream of speedj/servoj lines. Raises the OSError of a failed
+        write: the line may be torn, and ``exchange`` reconnects."""
         self.stats["stall_stops"] += 1
-        self._writer.forget()  # a move cut by the stopj is sent again
-        with contextlib.suppress(OSError, ValueError):
-            self._send(self._stop_line)
+        self._streaming = False
+        self._send(self._stop_line)
 
     def _drain(self, k: int, sock: socket.socket,
                newest: urp.RTState | None) -> urp.RTState | None:
@@ -383,8 +389,10 @@ class UR5Driver(Driver):
     def _reconnect(self, why: str) -> None:
         self.stats["disconnects"] += 1
         # stopj on the old connection first: a controller that stopped sending may still read
-        # (measured: the stopj came 0.5 s later, after the retry delay, on the new connection)
-        self.send_safe()
+        # (measured: the stopj came 0.5 s later, after the retry delay, on the new connection);
+        # not after a torn write, whose fragment it would be glued to
+        if self.gate is None or not self.gate.torn:
+            self.send_safe()
         self._close_socket()
         last = why
         for attempt in range(self.retries):

@@ -105,23 +105,26 @@ def _multiple(dt: float, period: float, tolerance: float) -> bool:
 
 
 def step_problem(prev: urp.RTState, state: urp.RTState, period: float | None,
-                 b: ConsistencyBounds) -> str | None:
+                 b: ConsistencyBounds, refused: int = 0) -> str | None:
     """Why ``state`` cannot follow ``prev`` on one stream (None if it can): the controller time
     advances by whole stream periods; over the step, each joint (actual and target) moved at a
     mean speed between its two reported speeds and its new speed is no farther from that mean
-    than its old one (within the slacks; over several periods, also within what
-    ``accel_rad_s2`` allows); the tool point moved at most ``tool_speed_m_s`` and kept its
-    distance from the flange."""
+    than its old one (within the slacks; when ``refused`` messages came in between, also within
+    what ``accel_rad_s2`` allows over those periods); the tool point moved at most
+    ``tool_speed_m_s`` and kept its distance from the flange."""
     dt = state.time - prev.time
     if not 0.0 < dt <= b.max_gap_s:
         return f"controller time went from {prev.time:.6f} s to {state.time:.6f} s"
     if period is not None and not _multiple(dt, period, b.period_tolerance):
         return (f"controller time step {dt * 1000:.4g} ms is not a whole number of stream "
                 f"periods ({period * 1000:.4g} ms)")
-    # one period: the speed changes little within it; several: it may change course (an
-    # accelerate-then-brake profile strays a dt/4 from the speeds at the ends, a dt/2 at most)
-    single = dt <= 1.5 * (period if period is not None else dt)
-    course = 0.0 if single else b.accel_rad_s2 * dt
+    # one period: the speed changes little within it; several, with messages refused between:
+    # it may change course (an accelerate-then-brake profile strays a t/4 from the speeds at the
+    # ends, a t/2 at most). Only over the refused ones: a step of many periods with nothing
+    # refused between is a lost stretch, or a flipped bit of the time, and is held as tightly.
+    course = 0.0
+    if refused and period is not None:
+        course = b.accel_rad_s2 * min(dt, (refused + 1) * period)
     for name, q1, v1, q0, v0, slack_q, slack_v in (
         ("q_actual", state.q_actual, state.qd_actual, prev.q_actual, prev.qd_actual,
          b.slack_rad, b.slack_rad_s),
@@ -228,13 +231,13 @@ class StreamCheck:
         if ref is None:  # the first reference: what was refused before it is not between two
             self._ref, self._seen, self._cand_seen = state, 0, 0
             return None
-        why, held = self._follows(ref, state)
+        why, held = self._follows(ref, state, self._seen)
         if why is None:
             self._drop_candidate()
             self._advance(ref, state)
             return None
         cand = self._candidate
-        if cand is not None and self._follows(cand, state)[0] is None:
+        if cand is not None and self._follows(cand, state, self._cand_seen)[0] is None:
             self._candidate = None  # confirmed (a change), or the reference was the odd one
             self._advance(cand, state, self._cand_seen)
             return None
@@ -246,9 +249,11 @@ class StreamCheck:
             return why
         return f"{why}: waiting for the next message to confirm it"
 
-    def _follows(self, prev: urp.RTState, state: urp.RTState) -> tuple[str | None, bool]:
-        """(why ``state`` cannot follow ``prev``, whether that is only a discrete change)."""
-        why = step_problem(prev, state, self.period, self.bounds)
+    def _follows(self, prev: urp.RTState, state: urp.RTState,
+                 refused: int = 0) -> tuple[str | None, bool]:
+        """(why ``state`` cannot follow ``prev``, whether that is only a discrete change), with
+        ``refused`` messages received between them."""
+        why = step_problem(prev, state, self.period, self.bounds, refused)
         if why is not None:
             return why, False
         why = change(prev, state, self.bounds)

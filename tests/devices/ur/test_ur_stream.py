@@ -294,6 +294,7 @@ def test_a_speed_may_change_course_over_several_periods_but_not_within_one():
     b = ConsistencyBounds()
     before = _joint0(1.0, 0.0, -0.0672)
     after = _joint0(1.040, -0.05424 * 0.040, -0.008)
-    assert step_problem(before, after, PERIOD, b) is None
+    assert step_problem(before, after, PERIOD, b, refused=4) is None
+    assert "does not fit its motion" in step_problem(before, after, PERIOD, b)  # none refused
     one = _joint0(1.008, -0.05424 * 0.008, -0.008)  # the same change within one period
     assert "does not fit its motion" in step_problem(before, one, PERIOD, b)
