@@ -107,6 +107,12 @@ class Tally:
     lost: int = 0
     examples: list[str] = field(default_factory=list)
 
+    def undeclared(self, exc: Exception) -> None:
+        """A parser raised something it does not declare (the first few are shown)."""
+        self.other += 1
+        if len(self.examples) < 3:
+            self.examples.append(f"{type(exc).__name__}: {exc}")
+
 
 # -- stream building ----------------------------------------------------------------------------
 def _noise(rng: random.Random, header: bytes, n: int) -> bytes:
@@ -189,9 +195,7 @@ def run_stream(parser: Parser, rng: random.Random, tally: Tally) -> None:
     except parser.declared:
         tally.declared += 1
     except Exception as exc:  # exactly what is being counted
-        tally.other += 1
-        if len(tally.examples) < 3:
-            tally.examples.append(f"{type(exc).__name__}: {exc}")
+        tally.undeclared(exc)
     tally.yielded += len(got)
     tally.rejects += parser.rejects(reader)
     if random_only:  # well-formed by chance is all a parser can promise for noise
@@ -410,9 +414,7 @@ def _run_two_connections(parser: Parser, rng: random.Random, tally: Tally) -> No
     except ProtocolError:  # declared: the stream cannot be framed, the driver reconnects
         tally.declared += 1
     except Exception as exc:  # exactly what is being counted
-        tally.other += 1
-        if len(tally.examples) < 3:
-            tally.examples.append(f"{type(exc).__name__}: {exc}")
+        tally.undeclared(exc)
     tally.yielded += len(got)
     tally.rejects += rx.stats["implausible"]
     tally.corrupt += sum(truth.get(s.time) != confirmed_fields(s) for s in got)

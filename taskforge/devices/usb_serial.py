@@ -47,3 +47,23 @@ def check_latency(port: str, timeout_s: float, root: Path | None = None) -> int 
                           f"reply timeout of {timeout_s * 1000:g} ms (replies would arrive up "
                           f"to {ms} ms late): {fix}")
     return ms
+
+
+class AdapterChecked:
+    """For a serial :class:`~taskforge.devices.base.Driver` (with ``port`` and ``timeout_s``):
+    :meth:`check_adapter` at the start of ``open`` refuses a slow adapter (:func:`check_latency`),
+    except in :meth:`rescue`, where a slow adapter only delays the replies and the safe WRITE
+    must still go out."""
+
+    _check_adapter = True
+
+    def check_adapter(self) -> None:
+        if self._check_adapter:
+            check_latency(self.port, self.timeout_s)
+
+    def rescue(self) -> None:
+        self._check_adapter = False
+        try:
+            super().rescue()
+        finally:
+            del self._check_adapter

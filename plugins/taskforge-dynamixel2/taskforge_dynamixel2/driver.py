@@ -21,7 +21,7 @@ from typing import Any
 
 import serial
 from taskforge.devices.base import Command, Driver
-from taskforge.devices.usb_serial import check_latency
+from taskforge.devices.usb_serial import AdapterChecked
 from taskforge.errors import DeviceError
 
 from taskforge_dynamixel2 import control_table as ct
@@ -49,7 +49,7 @@ _PORT_ERRORS = (OSError, serial.SerialException)
 _READER_MAX_LEN = 128  # the largest reply the driver asks for (64 bytes) with all its stuffing
 
 
-class DxlXDriver(Driver):
+class DxlXDriver(AdapterChecked, Driver):
     """:class:`~taskforge.devices.base.Driver` of one Protocol 2.0 servo in current control.
 
     ``exchange((current_ma,))`` returns ``(position_rad, velocity_rad_s, current_ma, voltage_v,
@@ -115,24 +115,11 @@ class DxlXDriver(Driver):
         return self._serial is not None
 
     # -- lifecycle ----------------------------------------------------------------------------
-    #: :meth:`open` refuses a USB adapter too slow for the reply timeout (not in :meth:`rescue`)
-    _check_adapter = True
-
-    def rescue(self) -> None:
-        """The base rescue (open, safe command, close) without the adapter check: a slow
-        adapter only delays the replies, and the safe WRITE must still go out."""
-        self._check_adapter = False
-        try:
-            super().rescue()
-        finally:
-            del self._check_adapter
-
     def open(self) -> None:
         """Open the port and put the servo in current control at zero current (idempotent)."""
         if self._serial is not None:
             return
-        if self._check_adapter:  # an FTDI adapter (U2D2) at its 16 ms default
-            check_latency(self.port, self.timeout_s)
+        self.check_adapter()  # an FTDI adapter (U2D2) at its 16 ms default
         try:
             self._serial = serial.Serial(self.port, self.baud, timeout=self.timeout_s,
                                          write_timeout=max(0.1, self.timeout_s))

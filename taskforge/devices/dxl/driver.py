@@ -19,7 +19,7 @@ from taskforge.devices.dxl import control_table as ct
 from taskforge.devices.dxl import protocol as p1
 from taskforge.devices.dxl import units
 from taskforge.devices.dxl.plausibility import BlockChecker
-from taskforge.devices.usb_serial import check_latency
+from taskforge.devices.usb_serial import AdapterChecked
 from taskforge.errors import DeviceError
 
 MODEL_MX64 = 310
@@ -49,7 +49,7 @@ _PORT_ERRORS = (OSError, serial.SerialException)
 _ACK_SIZE = 4 + p1.MIN_LEN  # a status packet without parameters
 
 
-class DxlDriver(Driver):
+class DxlDriver(AdapterChecked, Driver):
     """:class:`~taskforge.devices.base.Driver` of one MX-64 in torque (current) control mode.
 
     ``exchange((current_ma,))`` returns ``(position_rad, velocity_rad_s, current_ma, load,
@@ -122,24 +122,11 @@ class DxlDriver(Driver):
         return self._serial is not None
 
     # -- lifecycle ----------------------------------------------------------------------------
-    #: :meth:`open` refuses a USB adapter too slow for the reply timeout (not in :meth:`rescue`)
-    _check_adapter = True
-
-    def rescue(self) -> None:
-        """The base rescue (open, safe command, close) without the adapter check: a slow
-        adapter only delays the replies, and the safe WRITE must still go out."""
-        self._check_adapter = False
-        try:
-            super().rescue()
-        finally:
-            del self._check_adapter
-
     def open(self) -> None:
         """Open the port and put the servo in torque control mode at zero torque (idempotent)."""
         if self._serial is not None:
             return
-        if self._check_adapter:  # an FTDI adapter at its 16 ms default
-            check_latency(self.port, self.timeout_s)
+        self.check_adapter()  # an FTDI adapter at its 16 ms default
         try:
             self._serial = serial.Serial(
                 self.port, self.baud, timeout=self.timeout_s, write_timeout=max(0.1, self.timeout_s)
