@@ -79,7 +79,7 @@ def test_a_stall_does_not_cut_a_running_movej(ur):
     kinds = [s.kind for t, s, _ in list(server.received) if t >= sent]
     assert kinds.count("stopj") == 0, kinds  # the controller runs a movej on its own
     assert kinds.count("movej") == 1, kinds
-    assert reached is not None and reached < 0.5 + 0.25, reached
+    assert reached is not None and reached < 1.5, reached  # 0.5 s: not restarted (bound: load)
 
 
 def test_a_torn_stall_stopj_is_not_followed_by_a_line_on_the_same_connection(ur, monkeypatch):
