@@ -532,9 +532,10 @@ class MessageFramer:
         out: list = []
         pos = self._scan(buf, out)
         del buf[:pos]
+        decoded = [m for m in out if not isinstance(m, Refused)]
+        self.stats["messages"] += len(decoded)  # returned only: a failing call loses them
         if not refused:
-            out = [m for m in out if not isinstance(m, Refused)]
-        self.stats["messages"] += sum(not isinstance(m, Refused) for m in out)
+            out = decoded
         return out
 
     def _scan(self, buf: bytearray, out: list[RTState]) -> int:
@@ -563,7 +564,7 @@ class MessageFramer:
             except ProtocolError as exc:
                 self.stats["implausible"] += 1
                 self.last_implausible = str(exc)
-                out.append(Refused(_TIME.unpack_from(buf, pos + 4)[0], str(exc)))
+                out.append(_refused(buf, pos, str(exc)))
             pos += size
         return pos
 
@@ -578,7 +579,12 @@ class MessageFramer:
         self.stats["implausible"] += 1
         self.last_implausible = (f"size field {size} on a connection of {self.size}-byte "
                                  "messages (a corrupt size field)")
-        return Refused(_TIME.unpack_from(buf, pos + 4)[0], self.last_implausible)
+        return _refused(buf, pos, self.last_implausible)
+
+
+def _refused(buf: bytearray, pos: int, why: str) -> Refused:
+    """The :class:`Refused` mark of the message at ``buf[pos:]`` (its time field as read)."""
+    return Refused(_TIME.unpack_from(buf, pos + 4)[0], why)
 
 
 # -- URScript -------------------------------------------------------------------------------

@@ -32,7 +32,7 @@ every DeviceError text):
 
 * ``corrupt=RATE`` -- bits flipped in the sent messages, in each connection's copy on its own
   (``corrupted_messages`` counts copies). The stream has no checksum: the driver (2 connections
-  by default) acts on a message only when two copies agree on every field it reads, and drops
+  by default) acts on a message only when all copies agree on every field it reads, and drops
   the others (``stats["mismatched"]``, ``["unconfirmed"]``), so nothing corrupt is passed on; a
   confirmed message must still be plausible and consistent with the stream (its
   ``StreamCheck``), all counted in ``stats["implausible"]``. With ``streams=1`` the consistency

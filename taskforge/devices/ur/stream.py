@@ -298,15 +298,14 @@ def confirmed_fields(state: urp.RTState) -> bytes:
     values: list[float] = []
     for name in CONFIRMED_FIELDS:
         v = getattr(state, name)
-        values.extend(v) if isinstance(v, tuple) else values.append(v)
+        if isinstance(v, tuple):
+            values.extend(v)
+        else:
+            values.append(v)
     return struct.pack(f">{len(values)}d", *values)
 
 
-def _key(time: float) -> bytes:
-    return _TIME.pack(time)
-
-
-_TIME = struct.Struct(">d")
+_key = struct.Struct(">d").pack  #: a ballot's key: the bits of a controller time
 
 
 @dataclasses.dataclass
